@@ -11,6 +11,10 @@ separate processes on a private loopback Zenoh bus), as a third process sees it.
 - ``redeploy_ms``: from POST /assemblies to the first TorqueCommand of the new deployment, alternating
   paper-2 and paper-5 on the lockstep stack (a reconfiguration: the plant reloads); median of
   ``--redeploys``.
+- ``transport_floor``: what this machine's bus allows before any control work: samples of a
+  JointState's size sent at 1 kHz for ``--floor-s`` s to ``bench.echo``, a process that sends each
+  one straight back; round trip and the fraction slower than one period. The realtime figures can
+  not beat it by much: a state->command latency is one hop of it plus the controller's cycle.
 """
 from __future__ import annotations
 
@@ -18,6 +22,8 @@ import io
 import json
 import os
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -25,14 +31,16 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from services.bus import close_session, open_session, wait_alive
+import zenoh
+
+from services.bus import close_session, on_network_thread, open_session, wait_alive
 from services.cli.deploy import deploy_and_wait
 from services.cli.up import stack_services
 from services.compose import Stack, free_port
 from services.config_api.auth import auth_headers
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand, decode
+from shared.messages import Diagnostics, JointState, TorqueCommand, decode, encode
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = {"state_to_command_us_p99": 500.0, "missed_cycles_fraction": 0.001, "realtime_factor": 5.0,
@@ -44,6 +52,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--duration", type=float, default=30.0, help="realtime measurement, s (default 30)")
     parser.add_argument("--lockstep-s", type=float, default=10.0, help="lockstep measurement, wall s (default 10)")
     parser.add_argument("--redeploys", type=int, default=5, help="redeployments timed (default 5)")
+    parser.add_argument("--floor-s", type=float, default=10.0, help="transport floor measurement, s (default 10)")
 
 
 def _assembly(name: str, scenario: str) -> dict:
@@ -60,7 +69,7 @@ class Arrivals:
     def __init__(self, session, key: str):
         self.raw: list[tuple[float, bytes]] = []
         self.recording = False
-        self._sub = session.declare_subscriber(key, self._arrived)
+        self._sub = session.declare_subscriber(key, on_network_thread(self._arrived))
 
     def _arrived(self, sample) -> None:
         if self.recording:
@@ -191,17 +200,58 @@ def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple
                       "what": "POST /assemblies -> first TorqueCommand of the new deployment, paper-2 <-> paper-5"}
 
 
+def transport_floor(duration_s: float, rate_hz: float = 1000.0) -> dict:
+    port = free_port()
+    key = "mrrctl-bench/echo"
+    session = open_session(port=port)
+    echo = subprocess.Popen([sys.executable, "-m", "bench.echo", key], cwd=ROOT,
+                            env={**os.environ, "MRRCTL_ZENOH_PORT": str(port)})
+    sent: dict[int, float] = {}
+    back: dict[int, float] = {}
+    try:
+        if not wait_alive(session, f"{key}/alive", 60.0):
+            raise RuntimeError("bench.echo did not come up")
+        sub = session.declare_subscriber(f"{key}/pong", on_network_thread(lambda sample: back.setdefault(
+            int.from_bytes(sample.payload.to_bytes()[:8], "little"), time.perf_counter())))
+        pub = session.declare_publisher(f"{key}/ping", express=True, priority=zenoh.Priority.REAL_TIME)
+        padding = bytes(max(0, len(encode(JointState(1, 0.0, np.zeros(7), np.zeros(7), "0" * 12))) - 8))
+        period, warmup = 1.0 / rate_hz, int(WARMUP_S * rate_hz)
+        next_tick = time.perf_counter()
+        for k in range(warmup + int(duration_s * rate_hz)):
+            next_tick += period
+            delay = next_tick - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            if k >= warmup:
+                sent[k] = time.perf_counter()
+            pub.put(k.to_bytes(8, "little") + padding)
+        time.sleep(0.1)  # the last answers
+        sub.undeclare()
+        pub.undeclare()
+    finally:
+        echo.terminate()
+        echo.wait(10.0)
+        close_session(session)
+    rtt = np.array([back[k] - t for k, t in sent.items() if k in back]) * 1e6
+    return {"what": "round trip to bench.echo on the loopback bus, JointState-sized samples",
+            "rate_hz": rate_hz, "samples": len(sent), "lost": len(sent) - rtt.size,
+            "rtt_us_p50": float(np.percentile(rtt, 50)), "rtt_us_p99": float(np.percentile(rtt, 99)),
+            "rtt_us_max": float(rtt.max()),
+            "late_fraction": sum(1 for k, t in sent.items() if back.get(k, np.inf) - t > period) / len(sent)}
+
+
 def run(args) -> dict:
     for flag, value in (("--duration", args.duration), ("--lockstep-s", args.lockstep_s),
-                        ("--redeploys", args.redeploys)):
+                        ("--redeploys", args.redeploys), ("--floor-s", args.floor_s)):
         if not value > 0:
             raise InputError(flag, f"must be positive, got {value}")
     with tempfile.TemporaryDirectory(prefix="mrrctl-bench-") as tmp:
         rt = realtime(args.duration, Path(tmp))
         ls, redeploy = lockstep_and_redeploy(args.lockstep_s, args.redeploys, Path(tmp))
+    floor = transport_floor(args.floor_s)
     measured = {"state_to_command_us_p99": rt["state_to_command_us_p99"],
                 "missed_cycles_fraction": rt["missed_cycles_fraction"], "realtime_factor": ls["realtime_factor"],
                 "redeploy_ms": redeploy["median_ms"]}
     met = {k: (measured[k] >= v if k == "realtime_factor" else measured[k] <= v) for k, v in TARGETS.items()}
     return {"realtime": rt, "lockstep": ls, "redeploy_ms": redeploy["median_ms"], "redeploy": redeploy,
-            "targets": TARGETS, "targets_met": met, "cpus": os.cpu_count()}
+            "transport_floor": floor, "targets": TARGETS, "targets_met": met, "cpus": os.cpu_count()}

@@ -3,6 +3,9 @@
 # CLOCK (realtime, or lockstep with --lockstep), API_PORT (--port), DB (--db). MRRCTL_ZENOH_CONFIG and
 # MRRCTL_ZENOH_PORT, if set, reach every service through the environment; so do MRRCTL_TOKEN and
 # MRRCTL_TOKEN_FILE, the config_api's bearer token (`mrrctl up` creates ~/.config/mrrctl/token first).
+# The plant and the controller each keep to a CPU of their own (cpuset; MRRCTL_PLANT_CPUS and
+# MRRCTL_CONTROLLER_CPUS change them, "" lets a service run anywhere): on a 2-core machine this
+# halves the controller's missed cycles (`mrrctl bench loop`), as its caches stay warm between cycles.
 services:
   plant:
     command: ["${PYTHON}", "-m", "services.plant_sim", "--robot", "${ROBOT}", "--clock", "${CLOCK:-realtime}"]
@@ -12,6 +15,7 @@ services:
       liveliness: "mrrctl/${ROBOT}/alive/plant"
       timeout_s: 60
     stop_signal: SIGINT
+    cpuset: "${MRRCTL_PLANT_CPUS:-0}"
 
   controller:
     command: ["${PYTHON}", "-m", "services.controller", "--robot", "${ROBOT}", "--clock", "${CLOCK:-realtime}"]
@@ -21,6 +25,7 @@ services:
       liveliness: "mrrctl/${ROBOT}/alive/controller"
       timeout_s: 60
     stop_signal: SIGINT
+    cpuset: "${MRRCTL_CONTROLLER_CPUS:-1}"
 
   config_api:
     command: ["${PYTHON}", "-m", "services.config_api", "--robot", "${ROBOT}", "--host", "127.0.0.1",

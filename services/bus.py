@@ -97,6 +97,13 @@ def open_session(config: str | Path | None = None, port: int | None = None) -> z
     return zenoh.open(zenoh_config(config, port))
 
 
+def on_network_thread(callback) -> zenoh.handlers.Callback:
+    """A subscriber callback run on the Zenoh thread that received the sample, not handed over to a
+    Python thread first (zenoh-python's default): one thread wake-up less per sample, for the
+    per-cycle inputs (states, commands). The callback must be short: it holds up its link's input."""
+    return zenoh.handlers.Callback(callback, indirect=False)
+
+
 def wait_alive(session: zenoh.Session, key: str, timeout_s: float) -> bool:
     """Whether a liveliness token matching ``key`` appears on the bus within ``timeout_s``."""
     deadline = time.monotonic() + timeout_s

@@ -15,6 +15,8 @@ The file follows docker compose's shape, for processes instead of containers::
         restart: "no" | on-failure[:N]  # default "no": the stack stops when a service dies
         stop_signal: SIGTERM | SIGINT   # sent first on stop; SIGKILL after stop_grace_s
         stop_grace_s: 5
+        cpuset: "1"                     # CPUs it may run on ("0-3", "0,2"); "" or absent: any.
+                                        #   CPUs this machine lacks are left out (none left: any)
 
 ``Stack`` starts the services in dependency order, prefixes (and colours, on a terminal) their
 output lines, supervises them, and stops them in reverse order.
@@ -40,7 +42,8 @@ from shared.errors import InputError
 
 READY_KINDS = ("log", "http", "liveliness")
 _VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
-_SERVICE_KEYS = {"command", "environment", "depends_on", "ready", "restart", "stop_signal", "stop_grace_s"}
+_SERVICE_KEYS = {"command", "environment", "depends_on", "ready", "restart", "stop_signal", "stop_grace_s", "cpuset"}
+_CPU_RANGE = re.compile(r"(\d+)(?:-(\d+))?")
 _COLOURS = ("36", "33", "35", "32", "34", "31")
 
 
@@ -61,6 +64,7 @@ class ServiceSpec:
     max_restarts: int = 0  # restart: "no" -> 0, on-failure -> 3, on-failure:N -> N
     stop_signal: int = signal.SIGTERM
     stop_grace_s: float = 5.0
+    cpuset: frozenset[int] = frozenset()  # empty: any CPU
 
 
 class StackError(RuntimeError):
@@ -87,6 +91,17 @@ def _strings(value, where: str) -> list[str]:
                                               for v in value):
         raise InputError(where, "must be a list of strings")
     return [str(v) for v in value]
+
+
+def _cpuset(text: str, where: str) -> frozenset[int]:
+    """``"0-3"``, ``"0,2"``, ``"1"`` -> the CPU numbers; ``""`` -> none (any CPU)."""
+    cpus: set[int] = set()
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        m = _CPU_RANGE.fullmatch(part)
+        if m is None or (m.group(2) is not None and int(m.group(2)) < int(m.group(1))):
+            raise InputError(where, f"{part!r} is not a CPU number or range (e.g. \"1\", \"0-3\", \"0,2\")")
+        cpus.update(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
+    return frozenset(cpus)
 
 
 def _service(name: str, data, variables: dict, where: str) -> ServiceSpec:
@@ -135,7 +150,9 @@ def _service(name: str, data, variables: dict, where: str) -> ServiceSpec:
     grace = data.get("stop_grace_s", 5.0)
     if isinstance(grace, bool) or not isinstance(grace, (int, float)) or not grace > 0:
         raise InputError(f"{where}.stop_grace_s", f"must be a positive number of seconds, got {grace!r}")
-    return ServiceSpec(name, command, env, depends, ready, max_restarts, getattr(signal, stop_name), float(grace))
+    cpuset = _cpuset(substitute(str(data.get("cpuset", "")), variables, f"{where}.cpuset"), f"{where}.cpuset")
+    return ServiceSpec(name, command, env, depends, ready, max_restarts, getattr(signal, stop_name), float(grace),
+                       cpuset)
 
 
 def load_compose(path: str | Path, variables: dict) -> tuple[ServiceSpec, ...]:
@@ -204,9 +221,21 @@ class _Running:
         self.process = subprocess.Popen(list(self.spec.command), env={**self._env, **self.spec.environment},
                                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                         stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
+        self._pin(self.process.pid)
         self._reader = threading.Thread(target=self._read, args=(self.process,), daemon=True,
                                         name=f"log-{self.spec.name}")
         self._reader.start()
+
+    def _pin(self, pid: int) -> None:
+        """Keep the new process (still a single thread: its later threads inherit this) on its cpuset."""
+        cpus = self.spec.cpuset & os.sched_getaffinity(0)
+        if self.spec.cpuset and not cpus:
+            self._write(f"cpuset {sorted(self.spec.cpuset)}: no such CPU here, running on any")
+        elif cpus:
+            try:
+                os.sched_setaffinity(pid, cpus)
+            except ProcessLookupError:  # it died at once: supervision reports that
+                pass
 
     def _read(self, process: subprocess.Popen) -> None:
         pattern = re.compile(self.spec.ready.target) if self.spec.ready and self.spec.ready.kind == "log" else None
@@ -214,9 +243,12 @@ class _Running:
             line = line.rstrip("\n")
             if pattern is not None and pattern.search(line):
                 self.matched.set()
-            with self._out_lock:
-                self._out.write(f"{self._prefix}{line}\n")
-                self._out.flush()
+            self._write(line)
+
+    def _write(self, line: str) -> None:
+        with self._out_lock:
+            self._out.write(f"{self._prefix}{line}\n")
+            self._out.flush()
 
     def exit_code(self) -> int | None:
         return None if self.process is None else self.process.poll()

@@ -3,6 +3,7 @@ readiness, a dying service stopping the stack, restarts, stop escalation, nothin
 from __future__ import annotations
 
 import io
+import os
 import sys
 import textwrap
 import threading
@@ -55,12 +56,36 @@ def test_substitution_defaults_and_missing_variables():
     ("a: {command: [x], ready: {log: '('}}", "services.a.ready.log", "regular expression"),
     ("a: {command: [x], restart: always}", "services.a.restart", "on-failure"),
     ("a: {command: [x], stop_signal: SIGHUP}", "services.a.stop_signal", "SIGTERM"),
+    ("a: {command: [x], cpuset: 'one'}", "services.a.cpuset", "'one' is not a CPU number"),
+    ("a: {command: [x], cpuset: '3-1'}", "services.a.cpuset", "'3-1'"),
 ])
 def test_bad_compose_files_name_the_field(tmp_path, body, where, words):
     path = write(tmp_path, f"services:\n  {body}\n")
     with pytest.raises(InputError) as e:
         load_compose(path, {})
     assert where in e.value.where and words in e.value.reason
+
+
+def test_cpuset_pins_a_service_and_a_missing_cpu_is_left_out(tmp_path):
+    shown = "import os, time; print('cpus', sorted(os.sched_getaffinity(0))); time.sleep(60)"
+    path = write(tmp_path, f"""
+        services:
+          pinned: {{command: {py(shown)}, cpuset: "${{CPUS}}", ready: {{log: cpus}}}}
+          missing: {{command: {py(shown)}, cpuset: "100000", ready: {{log: cpus}}}}
+          free: {{command: {py(shown)}, cpuset: "", ready: {{log: cpus}}}}
+        """)
+    out = io.StringIO()
+    stack = Stack(load_compose(path, {"CPUS": "0"}), out=out, colour=False)
+    try:
+        stack.start()
+    finally:
+        stack.stop()
+    text, every = out.getvalue(), sorted(os.sched_getaffinity(0))
+    assert "pinned  | cpus [0]" in text
+    assert f"missing | cpus {every}" in text and "missing | cpuset [100000]: no such CPU here" in text
+    assert f"free    | cpus {every}" in text
+    shipped = load_compose(COMPOSE, {"PYTHON": "p", "ROBOT": "r", "API_PORT": 1, "DB": "d"})
+    assert {s.name: s.cpuset for s in shipped} == {"plant": {0}, "controller": {1}, "config_api": frozenset()}
 
 
 def test_dependency_order_readiness_prefixes_and_clean_stop(tmp_path):

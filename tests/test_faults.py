@@ -250,6 +250,37 @@ def test_failed_build_keeps_the_previous_deployment():
         bus.close_session(session, commands.sub, *loop.entities())
 
 
+def test_after_a_stall_the_controller_answers_the_newest_state_only():
+    """States that queued while the cycle was held up are not worked through: the newest valid
+    one is answered, the older ones are counted as skipped and the invalid one as invalid."""
+    session = bus.open_session(port=free_port())
+    keys = robot_keys("f-stall")
+    loop = ControllerLoop(session, "f-stall", "lockstep")
+    n = build_model(load_assembly(ASSEMBLY)).dof
+    commands = Timed(session, keys.command, TorqueCommand)
+
+    def state(seq: int) -> bytes:
+        return encode(JointState(seq, seq * PERIOD_S, np.zeros(n), np.zeros(n), "dep-s"))
+
+    try:
+        loop.build(encode(_deployment("dep-s")))
+        session.put(keys.state, state(1))
+        wait_for(lambda: commands.last(lambda c: c.seq == 1), "the command for state 1")
+        with loop._cycle_lock:  # a stalled cycle: the cycle thread takes state 2, then waits
+            session.put(keys.state, state(2))
+            time.sleep(0.3)
+            for data in (b"\xc1", state(3), state(4), state(5)):
+                session.put(keys.state, data)
+            time.sleep(0.3)
+        wait_for(lambda: commands.last(lambda c: c.seq == 5), "the command for state 5")
+        time.sleep(0.1)
+        assert sorted({c.seq for _, c in commands.snapshot()}) == [1, 2, 5]
+        assert loop.s.dropped == {"skipped": 2, "invalid": 1}
+    finally:
+        loop.stop.set()
+        bus.close_session(session, commands.sub, *loop.entities())
+
+
 @pytest.mark.slow
 def test_soak_bench_runs_briefly(tmp_path):
     """bench/soak.py end to end for a few seconds: two stacks, the API burst, the report's fields."""

@@ -3,11 +3,14 @@
 - Deployments are built on a builder thread and switched in at a cycle boundary; until then the
   previous deployment keeps running. After a switch the robot holds its position (fresh integral
   and tuner) and, SETTLE_S later, a named trajectory that was running restarts on the new robot.
+- One cycle thread answers the newest valid state of those waiting, so that after a stall the loop
+  does not work through stale states; the states never answered are counted as dropped "skipped"
+  (superseded, or lost on the bus).
 - States whose DoF or deployment_id do not match the active deployment, that do not decode, that
   come out of order (seq below the last answered one) or from a plant in its safe stop are dropped
   and counted by reason (Diagnostics.dropped).
 - State watchdog: no valid state for ``watchdog_periods`` control periods (wall clock, a timer
-  thread: the cycle runs in the state callback) -> mode "fault", flag "state_timeout", diagnostics at
+  thread: the cycle thread waits for states) -> mode "fault", flag "state_timeout", diagnostics at
   once, no command. The first valid state recovers: fresh integral and tuner, hold at its position,
   then a named trajectory that was running restarts (as after a redeploy). The watchdog is off from
   the arrival of a deployment for another assembly (the plant reloads) until its first state.
@@ -49,8 +52,9 @@ LATENCY_WINDOW = 1000  # cycles
 DEADLINE_PERIODS = 1.5  # a state later than this many periods after the previous one misses its deadline
 STREAM_TIMEOUT_S = 0.1
 SETTLE_S = 0.5
+STATE_QUEUE = 64  # states kept for the cycle thread (a flood of invalid ones must not push out the valid one)
 WARMUP_STEPS = 20  # controller steps run at build time, so that the first cycles on the bus are not slow
-# the GIL hand-off interval of a service process (Python's default 5 ms): a state callback waiting for
+# the GIL hand-off interval of a service process (Python's default 5 ms): the cycle thread waiting for
 # the GIL held by another thread (diagnostics, deployment builder) waits at most this long
 SWITCH_INTERVAL_S = 0.0002
 
@@ -169,8 +173,8 @@ class CycleState:
         self.time, self.q, self.q_d = 0.0, [], []
         self.step = None  # shared.control.Diagnostics of the last step
 
-    def count_drop(self, reason: str) -> None:
-        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+    def count_drop(self, reason: str, count: int = 1) -> None:
+        self.dropped[reason] = self.dropped.get(reason, 0) + count
 
     def latency_percentiles_us(self) -> tuple[float, float]:
         n = min(self.latency_count, LATENCY_WINDOW)
@@ -211,11 +215,10 @@ class ControllerLoop:
         self._deployment_subs = bus.follow_deployments(session, self.keys, self._deployments)
         self._reference_sub = session.declare_subscriber(self.keys.reference, self._on_reference)
         self._trajectory_sub = session.declare_subscriber(self.keys.trajectory, self._on_trajectory)
-        # The cycle runs inside the state callback: one thread hand-off less per cycle than a
-        # mailbox + loop thread (measured ~70 us p50 on loopback). Safe: _cycle_lock serialises
-        # cycles (a state arriving while one runs is dropped as "busy": it would be stale), and the
-        # other callbacks only post immutable values that the cycle picks up at its start.
-        self._state_sub = session.declare_subscriber(self.keys.state, self._on_state)
+        # States wait here for the cycle thread (see the module docstring); the other callbacks only
+        # post immutable values that the cycle picks up at its start.
+        self._state_sub = session.declare_subscriber(self.keys.state, zenoh.handlers.RingChannel(STATE_QUEUE))
+        threading.Thread(target=self._answer_states, name="control-cycle", daemon=True).start()  # ends at close
         self._token = session.liveliness().declare_token(self.keys.alive("controller"))
 
     def entities(self) -> tuple:
@@ -228,46 +231,59 @@ class ControllerLoop:
             self._events.add(name)
 
     # -- the control cycle ---------------------------------------------------------------------
-    def _on_state(self, sample) -> None:
-        arrival = time.perf_counter()
-        if not self._cycle_lock.acquire(blocking=False):
-            self.s.count_drop("busy")
-            return
-        try:
-            self._cycle(sample.payload.to_bytes(), arrival)
-        except Exception as e:  # a bug: no command (the plant holds), fault until the next deployment
-            if self.stop.is_set():
-                return  # the session is closing
-            if self.s.mode != "fault":
-                log(f"fault in the control cycle: {type(e).__name__}: {e}")
-            self.s.mode = "fault"
-        finally:
-            self._cycle_lock.release()
+    def _answer_states(self) -> None:
+        """The cycle thread: the states waiting -> one cycle for the newest valid one, until the
+        session closes."""
+        while not self.stop.is_set():
+            try:
+                waiting = [self._state_sub.recv()]
+            except zenoh.ZError:  # the session closed
+                return
+            while (sample := self._state_sub.try_recv()) is not None:
+                waiting.append(sample)
+            arrival = time.perf_counter()
+            with self._cycle_lock:
+                try:
+                    self._cycle([sample.payload.to_bytes() for sample in waiting], arrival)
+                except Exception as e:  # a bug: no command (the plant holds), fault until the next deployment
+                    if self.stop.is_set():
+                        return  # the session is closing
+                    if self.s.mode != "fault":
+                        log(f"fault in the control cycle: {type(e).__name__}: {e}")
+                    self.s.mode = "fault"
 
-    def _cycle(self, data: bytes, arrival: float) -> None:
-        if self._ready is not None:
-            self._switch_if_ready()
-        active, s = self.active, self.s
-        if active is None:
-            s.count_drop("no_deployment")
-            return
+    def _valid_state(self, data: bytes, active: Active) -> JointState | None:
+        """The state in ``data`` if the active deployment serves it, else None (the drop counted)."""
+        s = self.s
         try:
             state = decode(data, JointState)
         except InputError:
             s.count_drop("invalid")
-            return
+            return None
         if state.q.size != active.model.dof:
             s.count_drop("dof")
-            return
-        if state.status == "safe_stop":
+        elif state.status == "safe_stop":
             s.count_drop("plant_safe_stop")
-            return
-        if state.deployment_id not in self._accepted:
+        elif state.deployment_id not in self._accepted:
             s.count_drop("deployment")
-            return
-        if s.last_seq is not None and state.seq < s.last_seq:
+        elif s.last_seq is not None and state.seq < s.last_seq:
             s.count_drop("out_of_order")
+        else:
+            return state
+        return None
+
+    def _cycle(self, waiting: list[bytes], arrival: float) -> None:
+        """One control cycle: answer the newest valid state of those ``waiting`` (oldest first)."""
+        if self._ready is not None:
+            self._switch_if_ready()
+        active, s = self.active, self.s
+        if active is None:
+            s.count_drop("no_deployment", len(waiting))
             return
+        valid = [state for data in waiting if (state := self._valid_state(data, active)) is not None]
+        if not valid:
+            return
+        state = max(valid, key=lambda v: v.seq)
         self._last_valid = arrival
         if self._state_fault:
             self._recover(active)
@@ -276,7 +292,9 @@ class ControllerLoop:
         if state.seq == s.last_seq:  # a lockstep plant re-publishing a state already answered
             self._command_pub.put(s.last_command)
             return
-        if (self.realtime and s.last_seq is not None and state.seq == s.last_seq + 1
+        if s.last_seq is not None and state.seq > s.last_seq + 1:
+            s.count_drop("skipped", state.seq - s.last_seq - 1)  # superseded in the ring, or lost
+        elif (self.realtime and s.last_seq is not None
                 and arrival - s.last_arrival > DEADLINE_PERIODS * active.period):
             s.missed_deadlines += 1
         ref = self._reference(state, active)

@@ -115,7 +115,7 @@ class PlantLoop:
         self._deployment_subs = bus.follow_deployments(session, self.keys, self._deployments)
         # Lockstep steps the plant inside the command callback: one thread hand-off less per cycle
         # (measured ~70 us p50 on loopback); safe because every plant access holds _lock.
-        self._command_sub = session.declare_subscriber(self.keys.command, self._on_command)
+        self._command_sub = session.declare_subscriber(self.keys.command, bus.on_network_thread(self._on_command))
         self._resume_sub = session.declare_subscriber(self.keys.resume, self._on_resume)
         self._token = session.liveliness().declare_token(self.keys.alive("plant"))
 
