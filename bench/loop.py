@@ -30,7 +30,6 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-
 import zenoh
 
 from services.bus import close_session, on_network_thread, open_session, wait_alive
@@ -201,6 +200,7 @@ def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple
 
 
 def transport_floor(duration_s: float, rate_hz: float = 1000.0) -> dict:
+    """Round trips to bench.echo on a private bus (see the module docstring)."""
     port = free_port()
     key = "mrrctl-bench/echo"
     session = open_session(port=port)

@@ -44,6 +44,7 @@ READY_KINDS = ("log", "http", "liveliness")
 _VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 _SERVICE_KEYS = {"command", "environment", "depends_on", "ready", "restart", "stop_signal", "stop_grace_s", "cpuset"}
 _CPU_RANGE = re.compile(r"(\d+)(?:-(\d+))?")
+MAX_CPU = 4095  # the highest CPU number a cpuset may name
 _COLOURS = ("36", "33", "35", "32", "34", "31")
 
 
@@ -100,6 +101,8 @@ def _cpuset(text: str, where: str) -> frozenset[int]:
         m = _CPU_RANGE.fullmatch(part)
         if m is None or (m.group(2) is not None and int(m.group(2)) < int(m.group(1))):
             raise InputError(where, f"{part!r} is not a CPU number or range (e.g. \"1\", \"0-3\", \"0,2\")")
+        if int(m.group(2) or m.group(1)) > MAX_CPU:
+            raise InputError(where, f"{part!r}: CPU numbers go up to {MAX_CPU}")
         cpus.update(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
     return frozenset(cpus)
 
@@ -228,10 +231,12 @@ class _Running:
 
     def _pin(self, pid: int) -> None:
         """Keep the new process (still a single thread: its later threads inherit this) on its cpuset."""
+        if not self.spec.cpuset or not hasattr(os, "sched_setaffinity"):  # not Linux: no pinning
+            return
         cpus = self.spec.cpuset & os.sched_getaffinity(0)
-        if self.spec.cpuset and not cpus:
+        if not cpus:
             self._write(f"cpuset {sorted(self.spec.cpuset)}: no such CPU here, running on any")
-        elif cpus:
+        else:
             try:
                 os.sched_setaffinity(pid, cpus)
             except ProcessLookupError:  # it died at once: supervision reports that

@@ -58,6 +58,7 @@ def test_substitution_defaults_and_missing_variables():
     ("a: {command: [x], stop_signal: SIGHUP}", "services.a.stop_signal", "SIGTERM"),
     ("a: {command: [x], cpuset: 'one'}", "services.a.cpuset", "'one' is not a CPU number"),
     ("a: {command: [x], cpuset: '3-1'}", "services.a.cpuset", "'3-1'"),
+    ("a: {command: [x], cpuset: '0-99999999'}", "services.a.cpuset", "go up to 4095"),
 ])
 def test_bad_compose_files_name_the_field(tmp_path, body, where, words):
     path = write(tmp_path, f"services:\n  {body}\n")
@@ -71,7 +72,7 @@ def test_cpuset_pins_a_service_and_a_missing_cpu_is_left_out(tmp_path):
     path = write(tmp_path, f"""
         services:
           pinned: {{command: {py(shown)}, cpuset: "${{CPUS}}", ready: {{log: cpus}}}}
-          missing: {{command: {py(shown)}, cpuset: "100000", ready: {{log: cpus}}}}
+          missing: {{command: {py(shown)}, cpuset: "4095", ready: {{log: cpus}}}}
           free: {{command: {py(shown)}, cpuset: "", ready: {{log: cpus}}}}
         """)
     out = io.StringIO()
@@ -82,7 +83,7 @@ def test_cpuset_pins_a_service_and_a_missing_cpu_is_left_out(tmp_path):
         stack.stop()
     text, every = out.getvalue(), sorted(os.sched_getaffinity(0))
     assert "pinned  | cpus [0]" in text
-    assert f"missing | cpus {every}" in text and "missing | cpuset [100000]: no such CPU here" in text
+    assert f"missing | cpus {every}" in text and "missing | cpuset [4095]: no such CPU here" in text
     assert f"free    | cpus {every}" in text
     shipped = load_compose(COMPOSE, {"PYTHON": "p", "ROBOT": "r", "API_PORT": 1, "DB": "d"})
     assert {s.name: s.cpuset for s in shipped} == {"plant": {0}, "controller": {1}, "config_api": frozenset()}
