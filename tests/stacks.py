@@ -6,6 +6,7 @@ import dataclasses
 from contextlib import contextmanager
 import io
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -20,7 +21,7 @@ from services.cli.up import stack_services
 from services.compose import Stack, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
-__all__ = ["COMPOSE", "ROOT", "PrivateBus", "ServiceProcesses", "free_port", "gone", "running_config_api", "shipped_stack", "stop_and_check",
+__all__ = ["COMPOSE", "ROOT", "PrivateBus", "ServiceProcesses", "free_port", "gone", "running_config_api", "service_processes", "shipped_stack", "stop_and_check",
            "wait_gone"]
 
 
@@ -131,6 +132,20 @@ def stop_and_check(s: ServiceProcesses) -> None:
     assert all(p.poll() is not None for p in procs), "a service process was left running"
     unclean = [(p.args[2], p.returncode) for p in procs if p not in s.killed and p.returncode != 0]
     assert not unclean, f"services that did not shut down cleanly on SIGINT: {unclean}"
+
+
+@contextmanager
+def service_processes(logs: Path):
+    """ServiceProcesses on a private bus, with a test session on it (``.session``) and an API token in
+    their environment (``.token``); at exit the session closes and the processes are stopped and checked."""
+    s = ServiceProcesses(free_port(), logs)
+    s.env["MRRCTL_TOKEN"] = s.token = secrets.token_urlsafe(16)
+    s.session = open_session(port=s.port)
+    try:
+        yield s
+    finally:
+        close_session(s.session)
+        stop_and_check(s)
 
 
 @contextmanager

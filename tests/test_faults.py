@@ -4,7 +4,6 @@ build fails half-way."""
 from __future__ import annotations
 
 import json
-import secrets
 import subprocess
 import sys
 import threading
@@ -21,7 +20,7 @@ from shared.assembly import load_assembly
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, decode, encode
 from shared.model import build_model
-from stacks import ROOT, ServiceProcesses, stop_and_check
+from stacks import ROOT, service_processes
 from test_services_loop import SCENARIO, wait_for
 
 RATE_HZ = 500.0  # the paper's rate (and the default)
@@ -64,14 +63,8 @@ def _deployment(dep_id: str) -> DeploymentMsg:
 
 @pytest.fixture
 def stack(tmp_path):
-    s = ServiceProcesses(free_port(), tmp_path)
-    s.env["MRRCTL_TOKEN"] = s.token = secrets.token_urlsafe(16)
-    s.session = bus.open_session(port=s.port)
-    try:
+    with service_processes(tmp_path) as s:
         yield s
-    finally:
-        bus.close_session(s.session)
-        stop_and_check(s)
 
 
 def _serve_deployment(stack, keys, msg: DeploymentMsg) -> tuple:

@@ -13,14 +13,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services import bus
-from services.compose import free_port
 from shared.assembly import load_assembly
 from shared.model import build_model
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import (MAX_BYTES, PLANT_STATUSES, Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint,
                              ResumeRequest, TorqueCommand, TrajectoryRequest, decode, encode)
-from stacks import ServiceProcesses, stop_and_check
+from stacks import service_processes
 from test_services_loop import Recorder, _deployment, wait_for
 
 CLASSES = (JointState, TorqueCommand, ReferenceSetpoint, TrajectoryRequest, Diagnostics, DeploymentMsg,
@@ -173,13 +172,8 @@ def test_joint_state_status_is_optional_and_checked():
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture
 def stack(tmp_path):
-    s = ServiceProcesses(free_port(), tmp_path)
-    s.session = bus.open_session(port=s.port)
-    try:
+    with service_processes(tmp_path) as s:
         yield s
-    finally:
-        bus.close_session(s.session)
-        stop_and_check(s)
 
 
 def _garbage(rng: np.random.Generator, dof: int, deployment_id: str) -> list[bytes]:

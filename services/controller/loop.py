@@ -244,7 +244,7 @@ class ControllerLoop:
             arrival = time.perf_counter()
             with self._cycle_lock:
                 try:
-                    self._cycle([sample.payload.to_bytes() for sample in waiting], arrival)
+                    self._cycle(waiting, arrival)
                 except Exception as e:  # a bug: no command (the plant holds), fault until the next deployment
                     if self.stop.is_set():
                         return  # the session is closing
@@ -272,18 +272,21 @@ class ControllerLoop:
             return state
         return None
 
-    def _cycle(self, waiting: list[bytes], arrival: float) -> None:
-        """One control cycle: answer the newest valid state of those ``waiting`` (oldest first)."""
+    def _cycle(self, waiting: list, arrival: float) -> None:
+        """One control cycle: answer the newest valid state of the samples ``waiting``."""
         if self._ready is not None:
             self._switch_if_ready()
         active, s = self.active, self.s
         if active is None:
             s.count_drop("no_deployment", len(waiting))
             return
-        valid = [state for data in waiting if (state := self._valid_state(data, active)) is not None]
-        if not valid:
+        state = None
+        for sample in waiting:
+            candidate = self._valid_state(sample.payload.to_bytes(), active)
+            if candidate is not None and (state is None or candidate.seq > state.seq):
+                state = candidate
+        if state is None:
             return
-        state = max(valid, key=lambda v: v.seq)
         self._last_valid = arrival
         if self._state_fault:
             self._recover(active)
