@@ -19,9 +19,13 @@ from services.bus import close_session, open_session, wait_alive
 from services.cli.up import COMPOSE_FILE as COMPOSE
 from services.cli.up import stack_services
 from services.compose import Stack, free_port
+from shared.assembly import load_assembly
+from shared.messages import DeploymentMsg
+from shared.simulation import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-__all__ = ["COMPOSE", "ROOT", "PrivateBus", "ServiceProcesses", "free_port", "gone", "running_config_api", "service_processes", "shipped_stack", "stop_and_check",
+SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV plant and control settings
+__all__ = ["COMPOSE", "ROOT", "PrivateBus", "ServiceProcesses", "free_port", "gone", "running_config_api", "SCENARIO", "scenario_deployment", "service_processes", "shipped_stack", "stop_and_check",
            "wait_gone"]
 
 
@@ -132,6 +136,14 @@ def stop_and_check(s: ServiceProcesses) -> None:
     assert all(p.poll() is not None for p in procs), "a service process was left running"
     unclean = [(p.args[2], p.returncode) for p in procs if p not in s.killed and p.returncode != 0]
     assert not unclean, f"services that did not shut down cleanly on SIGINT: {unclean}"
+
+
+def scenario_deployment(dep_id: str, assembly: str, settings: dict | None = None,
+                        plant: dict | None = None) -> DeploymentMsg:
+    """A deployment of a shipped assembly with SCENARIO's control and plant settings (``settings`` and
+    ``plant`` override some of them)."""
+    return DeploymentMsg(dep_id, load_assembly(assembly).to_dict(), {**SCENARIO.control.to_dict(), **(settings or {})},
+                         {**SCENARIO.plant.to_dict(), **(plant or {})}, time.time())
 
 
 @contextmanager

@@ -38,7 +38,7 @@ def inbox(session, key: str, cls) -> Collector:
 
 def first(collector: Collector, predicate, timeout_s: float, start: int = 0):
     """The first message from index ``start`` on that satisfies ``predicate``."""
-    return wait_for(lambda: next((m for m in collector.items[start:] if predicate(m)), None), timeout_s)
+    return wait_for(lambda: next((m for m in collector.items[start:] if predicate(m)), None), timeout_s=timeout_s)
 
 
 @pytest.fixture(scope="module")

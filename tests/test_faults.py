@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import threading
 import time
 
 import httpx
@@ -18,10 +17,10 @@ from services.compose import free_port
 from services.controller.loop import ControllerLoop
 from shared.assembly import load_assembly
 from shared.keys import robot_keys
-from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, decode, encode
+from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode
 from shared.model import build_model
-from stacks import ROOT, service_processes
-from test_services_loop import SCENARIO, wait_for
+from stacks import ROOT, scenario_deployment, service_processes
+from waiting import Recorder, wait_for
 
 RATE_HZ = 500.0  # the paper's rate (and the default)
 PERIOD_S = 1.0 / RATE_HZ
@@ -33,32 +32,9 @@ ASSEMBLY = "paper-1"  # no module torque_rate: the settings' default (1000 N m/s
 RATE_LIMIT = 1000.0  # N m/s, ControlSettings / PlantSpec default torque_rate_limit
 
 
-class Timed:
-    """Every message on a key with its arrival time (perf_counter), decoded."""
-
-    def __init__(self, session, key: str, cls):
-        self._lock, self.items = threading.Lock(), []
-        self._cls = cls
-        self.sub = session.declare_subscriber(key, self._on)
-
-    def _on(self, sample) -> None:
-        t = time.perf_counter()
-        msg = decode(sample.payload.to_bytes(), self._cls)
-        with self._lock:
-            self.items.append((t, msg))
-
-    def snapshot(self) -> list:
-        with self._lock:
-            return list(self.items)
-
-    def last(self, predicate=lambda m: True):
-        return next((m for _, m in reversed(self.snapshot()) if predicate(m)), None)
-
-
 def _deployment(dep_id: str) -> DeploymentMsg:
-    settings = {**SCENARIO.control.to_dict(), "rate_hz": RATE_HZ, "watchdog_periods": CONTROLLER_WATCHDOG_PERIODS}
-    plant = {**SCENARIO.plant.to_dict(), "rate_hz": RATE_HZ, "watchdog_periods": PLANT_WATCHDOG_PERIODS}
-    return DeploymentMsg(dep_id, load_assembly(ASSEMBLY).to_dict(), settings, plant, time.time())
+    return scenario_deployment(dep_id, ASSEMBLY, {"rate_hz": RATE_HZ, "watchdog_periods": CONTROLLER_WATCHDOG_PERIODS},
+                               {"rate_hz": RATE_HZ, "watchdog_periods": PLANT_WATCHDOG_PERIODS})
 
 
 @pytest.fixture
@@ -95,8 +71,8 @@ def test_plant_killed_then_restarted(stack):
     robot, keys = "f-plant", robot_keys("f-plant")
     plant = stack.plant(robot, "realtime", name="plant-1")
     stack.controller(robot, "realtime")
-    states, diags = Timed(stack.session, keys.state, JointState), Timed(stack.session, keys.diagnostics, Diagnostics)
-    commands = Timed(stack.session, keys.command, TorqueCommand)
+    states, diags = Recorder(stack.session, keys.state, JointState), Recorder(stack.session, keys.diagnostics, Diagnostics)
+    commands = Recorder(stack.session, keys.command, TorqueCommand)
     entities = _serve_deployment(stack, keys, _deployment("dep-f"))
     try:
         before = wait_for(lambda: diags.last(lambda d: d.deployment_id == "dep-f" and d.mode == "hold"
@@ -105,9 +81,9 @@ def test_plant_killed_then_restarted(stack):
         stack.kill(plant)
 
         def faults_after_kill():  # a load stall before the kill may have tripped the watchdog already
-            return [(t, d) for t, d in diags.snapshot() if d.mode == "fault" and t > killed]
+            return [(t, d) for t, d in diags.timed() if d.mode == "fault" and t > killed]
         wait_for(faults_after_kill, "the fault")
-        last_state = max(t for t, s in states.snapshot() if s.deployment_id == "dep-f")
+        last_state = max(t for t, s in states.timed() if s.deployment_id == "dep-f")
         first_fault, fault = next((t, d) for t, d in faults_after_kill() if t >= last_state)
         assert "state_timeout" in fault.flags and fault.deployment_id == "dep-f"
         detection = first_fault - last_state
@@ -116,7 +92,7 @@ def test_plant_killed_then_restarted(stack):
         # no command while the plant is gone
         silent_from = first_fault + 0.01
         time.sleep(0.3)
-        assert not [t for t, _ in commands.snapshot() if t > silent_from]
+        assert not [t for t, _ in commands.timed() if t > silent_from]
         assert diags.last().mode == "fault" and diags.last().cycles == fault.cycles
 
         restarted = time.perf_counter()
@@ -124,10 +100,10 @@ def test_plant_killed_then_restarted(stack):
         recovered = wait_for(lambda: diags.last(lambda d: d.mode == "hold" and d.cycles > fault.cycles + 500),
                              "control with the restarted plant")
         assert recovered.deployment_id == "dep-f" and recovered.error_norm < 0.01
-        assert any("state_recovered" in d.flags for t, d in diags.snapshot() if t > restarted)
-        assert _check_rate_limited(commands.snapshot(), "dep-f") > before.cycles
+        assert any("state_recovered" in d.flags for t, d in diags.timed() if t > restarted)
+        assert _check_rate_limited(commands.timed(), "dep-f") > before.cycles
         # the command stream around the restart: the first commands ramp (no spike from the old posture)
-        after = [c for t, c in commands.snapshot() if t > restarted]
+        after = [c for t, c in commands.timed() if t > restarted]
         assert after[0].seq < 50  # the new plant counts from 1
     finally:
         for e in entities:
@@ -138,15 +114,15 @@ def test_controller_killed_plant_stops_safely_and_resumes(stack):
     robot, keys = "f-ctrl", robot_keys("f-ctrl")
     stack.plant(robot, "realtime")
     controller = stack.controller(robot, "realtime", name="controller-1")
-    states, commands = Timed(stack.session, keys.state, JointState), Timed(stack.session, keys.command, TorqueCommand)
-    diags = Timed(stack.session, keys.diagnostics, Diagnostics)
+    states, commands = Recorder(stack.session, keys.state, JointState), Recorder(stack.session, keys.command, TorqueCommand)
+    diags = Recorder(stack.session, keys.diagnostics, Diagnostics)
     entities = _serve_deployment(stack, keys, _deployment("dep-c"))
     try:
         wait_for(lambda: diags.last(lambda d: d.deployment_id == "dep-c" and d.cycles > 500), "control running")
         stack.kill(controller)
         safe = wait_for(lambda: states.last(lambda s: s.status == "safe_stop"), "the plant's safe stop")
-        snapshot = states.snapshot()
-        last_command = max(c.seq for _, c in commands.snapshot() if c.deployment_id == "dep-c")
+        snapshot = states.timed()
+        last_command = max(c.seq for _, c in commands.timed() if c.deployment_id == "dep-c")
         first_safe_t, first_safe = next((t, s) for t, s in snapshot if s.status == "safe_stop")
         # the stale command was applied for at most 20 control periods (the state after them is safe)
         print(f"safe stop {first_safe.seq - last_command} periods after the last command")
@@ -155,7 +131,7 @@ def test_controller_killed_plant_stops_safely_and_resumes(stack):
         assert safe.deployment_id == ""  # a safe plant serves no deployment
         # braking: the joints come to rest (measured qd noise sigma = 0.03 rad/s)
         time.sleep(0.5)
-        late = [s for t, s in states.snapshot() if t > first_safe_t + 0.3]
+        late = [s for t, s in states.timed() if t > first_safe_t + 0.3]
         assert late and all(s.status == "safe_stop" for s in late)
         assert float(np.mean([np.abs(s.qd).mean() for s in late])) < 0.05
         # the explicit resume: the plant waits for commands again, and a new controller takes over
@@ -180,8 +156,8 @@ def test_config_api_killed_control_continues(stack, tmp_path):
     api_port = free_port()
     api = stack.start("config_api", "services.config_api", "--robot", robot, "--port", str(api_port),
                       "--db", str(tmp_path / "api.sqlite3"))
-    commands = Timed(stack.session, keys.command, TorqueCommand)
-    diags = Timed(stack.session, keys.diagnostics, Diagnostics)
+    commands = Recorder(stack.session, keys.command, TorqueCommand)
+    diags = Recorder(stack.session, keys.diagnostics, Diagnostics)
     for service in ("plant", "controller", "config_api"):
         assert bus.wait_alive(stack.session, keys.alive(service), 40.0), f"{service} never came alive"
     body = {**json.loads((ROOT / "deploy" / "assemblies" / f"{ASSEMBLY}.json").read_text()),
@@ -193,13 +169,13 @@ def test_config_api_killed_control_continues(stack, tmp_path):
     stack.kill(api)
     killed = time.perf_counter()
     time.sleep(2.0)
-    window = [c for t, c in commands.snapshot() if killed < t <= killed + 2.0]
+    window = [c for t, c in commands.timed() if killed < t <= killed + 2.0]
     # commands kept coming at the control rate (generous for a loaded machine), for the same deployment
     assert len(window) > 0.5 * 2.0 * RATE_HZ, len(window)
     assert {c.deployment_id for c in window} == {dep_id}
-    gaps = np.diff([t for t, c in commands.snapshot() if killed < t <= killed + 2.0])
+    gaps = np.diff([t for t, c in commands.timed() if killed < t <= killed + 2.0])
     assert gaps.max() < CONTROLLER_WATCHDOG_PERIODS * PERIOD_S, gaps.max()
-    later = [d for t, d in diags.snapshot() if t > killed]
+    later = [d for t, d in diags.timed() if t > killed]
     assert later and all(d.mode == "hold" and d.deployment_id == dep_id for d in later)
     assert not any("state_timeout" in d.flags for d in later)
     assert later[-1].cycles - before.cycles > 0.5 * 2.0 * RATE_HZ  # the loop kept cycling (loaded machine)
@@ -213,7 +189,7 @@ def test_failed_build_keeps_the_previous_deployment():
     keys = robot_keys("f-build")
     loop = ControllerLoop(session, "f-build", "lockstep")
     n = build_model(load_assembly(ASSEMBLY)).dof
-    commands = Timed(session, keys.command, TorqueCommand)
+    commands = Recorder(session, keys.command, TorqueCommand)
     seq = [0]
 
     def answered(dep_id: str) -> TorqueCommand:
@@ -250,7 +226,7 @@ def test_after_a_stall_the_controller_answers_the_newest_state_only():
     keys = robot_keys("f-stall")
     loop = ControllerLoop(session, "f-stall", "lockstep")
     n = build_model(load_assembly(ASSEMBLY)).dof
-    commands = Timed(session, keys.command, TorqueCommand)
+    commands = Recorder(session, keys.command, TorqueCommand)
 
     def state(seq: int) -> bytes:
         return encode(JointState(seq, seq * PERIOD_S, np.zeros(n), np.zeros(n), "dep-s"))
@@ -267,7 +243,7 @@ def test_after_a_stall_the_controller_answers_the_newest_state_only():
             time.sleep(0.3)
         wait_for(lambda: commands.last(lambda c: c.seq == 5), "the command for state 5")
         time.sleep(0.1)
-        assert sorted({c.seq for _, c in commands.snapshot()}) == [1, 2, 5]
+        assert sorted({c.seq for _, c in commands.timed()}) == [1, 2, 5]
         assert loop.s.dropped == {"skipped": 2, "invalid": 1}
     finally:
         loop.stop.set()

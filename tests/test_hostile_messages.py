@@ -19,8 +19,8 @@ from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import (MAX_BYTES, PLANT_STATUSES, Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint,
                              ResumeRequest, TorqueCommand, TrajectoryRequest, decode, encode)
-from stacks import service_processes
-from test_services_loop import Recorder, _deployment, wait_for
+from stacks import scenario_deployment, service_processes
+from waiting import Recorder, wait_for
 
 CLASSES = (JointState, TorqueCommand, ReferenceSetpoint, TrajectoryRequest, Diagnostics, DeploymentMsg,
            ResumeRequest)
@@ -207,7 +207,7 @@ def test_services_survive_a_garbage_flood_and_keep_control(stack):
     commands = Recorder(session, keys.command, TorqueCommand)
     for service in ("plant", "controller"):
         assert bus.wait_alive(session, keys.alive(service), 40.0)
-    session.put(keys.deployment, encode(_deployment("dep-h", "paper-1")))
+    session.put(keys.deployment, encode(scenario_deployment("dep-h", "paper-1")))
     before = wait_for(lambda: diags.last(lambda d: d.deployment_id == "dep-h" and d.cycles > 200), "control running")
     stop, rounds = threading.Event(), [0]
 

@@ -90,7 +90,7 @@ def test_kill_9_while_writing_leaves_a_consistent_database(tmp_path):
     try:
         assert writer.stdout.readline().strip() == "writing"
         with sqlite3.connect(path) as db:  # wait for a good number of committed requests
-            wait_for(lambda: db.execute("SELECT COUNT(*) FROM deployments").fetchone()[0] >= 30, 30.0)
+            wait_for(lambda: db.execute("SELECT COUNT(*) FROM deployments").fetchone()[0] >= 30, timeout_s=30.0)
         writer.send_signal(signal.SIGKILL)
     finally:
         writer.kill()
@@ -163,8 +163,8 @@ def test_kill_9_of_the_config_api_restores_and_republishes_the_active_deployment
         assert wait_gone([api_pid])
         killed = len(diagnostics.items)
         # the loop does not need the config_api: it keeps running the deployment
-        latest = wait_for(lambda: diagnostics.items[killed:] and diagnostics.items[-1], 10.0)
-        wait_for(lambda: diagnostics.items[-1].cycles > latest.cycles + 100, 30.0)
+        latest = wait_for(lambda: diagnostics.items[killed:] and diagnostics.items[-1], timeout_s=10.0)
+        wait_for(lambda: diagnostics.items[-1].cycles > latest.cycles + 100, timeout_s=30.0)
         assert {d.deployment_id for d in diagnostics.items[killed:]} == {second["id"]}
         with pytest.raises(httpx.TransportError):
             httpx.get(f"{url}/health")
@@ -173,7 +173,7 @@ def test_kill_9_of_the_config_api_restores_and_republishes_the_active_deployment
         marker = len(deployments.items)
         stacks["api"].start()
         stacks["pids"].extend(stacks["api"].pids)
-        republished = wait_for(lambda: deployments.items[marker:], 10.0)
+        republished = wait_for(lambda: deployments.items[marker:], timeout_s=10.0)
         assert [m.id for m in republished] == [second["id"]]
         assert republished[0].assembly["name"] == "paper-2-wide"
         state = httpx.get(f"{url}/deployment").json()
@@ -188,7 +188,7 @@ def test_kill_9_of_the_config_api_restores_and_republishes_the_active_deployment
         assert stored["source"] == "override" and stored["uncertainty"] == OVERRIDE and stored["updated_by"] == "alice"
         # the controller still runs the same deployment, uninterrupted
         after = len(diagnostics.items)
-        wait_for(lambda: len(diagnostics.items) > after + 10, 10.0)
+        wait_for(lambda: len(diagnostics.items) > after + 10, timeout_s=10.0)
         assert {d.deployment_id for d in diagnostics.items[killed:]} == {second["id"]}
         assert all(b.cycles >= a.cycles for a, b in zip(diagnostics.items[killed:], diagnostics.items[killed + 1:]))
     finally:

@@ -1,7 +1,6 @@
 """plant_sim and controller as real processes on a real Zenoh bus (loopback, a private port per test)."""
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import threading
@@ -12,75 +11,23 @@ import numpy as np
 import pytest
 
 from services import bus
-from stacks import ROOT, ServiceProcesses, stop_and_check
+from stacks import ROOT, SCENARIO, ServiceProcesses, free_port, scenario_deployment, stop_and_check
+from waiting import RECORDERS, TIMEOUT_S, Recorder, wait_for
 from shared.simulation import named_trajectory, scenario_trajectories
 from shared.assembly import load_assembly
-from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import (Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand,
-                             TrajectoryRequest, decode, encode)
+                             TrajectoryRequest, encode)
 from shared.model import build_model
-from shared.simulation import load_scenario, run as simulate
+from shared.simulation import run as simulate
 from shared.trajectory import rest_configuration
 
-SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV plant and control settings
-TIMEOUT_S = 40.0  # upper bound for any wait below (a hung stack fails instead of hanging)
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _model(name: str):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # IMPROV module 7's inertia warning
         return build_model(load_assembly(name))
-
-
-def _deployment(dep_id: str, assembly: str) -> DeploymentMsg:
-    return DeploymentMsg(dep_id, load_assembly(assembly).to_dict(), SCENARIO.control.to_dict(),
-                         SCENARIO.plant.to_dict(), time.time())
-
-
-def wait_for(predicate, what: str, timeout_s: float = TIMEOUT_S):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
-RECORDERS: list["Recorder"] = []
-
-
-class Recorder:
-    """Every message on a key, decoded, in arrival order (appended from the Zenoh thread); what
-    does not decode is kept in ``errors`` (checked after every test)."""
-
-    def __init__(self, session, key: str, cls):
-        self.items, self.errors, self.cls, self._lock = [], [], cls, threading.Lock()
-        self.sub = session.declare_subscriber(key, self._on)
-        RECORDERS.append(self)
-
-    def _on(self, sample):
-        try:
-            msg = decode(sample.payload.to_bytes(), self.cls)
-        except InputError as e:
-            self.errors.append(str(e))
-            return
-        with self._lock:
-            self.items.append(msg)
-
-    def snapshot(self) -> list:
-        with self._lock:
-            return list(self.items)
-
-    def last(self, predicate=lambda m: True):
-        return next((m for m in reversed(self.snapshot()) if predicate(m)), None)
 
 
 @pytest.fixture(autouse=True)
@@ -93,7 +40,7 @@ def every_message_decodes():
 
 @pytest.fixture
 def port():
-    return _free_port()
+    return free_port()
 
 
 @pytest.fixture
@@ -170,7 +117,7 @@ def test_lockstep_tracking_then_redeploy_to_fewer_joints(stack, session):
     _alive(session, robot, "plant", "controller")
     assert wait_for(lambda: diags.last(), "idle diagnostics").mode == "idle"
 
-    session.put(keys.deployment, encode(_deployment("dep-5", "paper-5")))
+    session.put(keys.deployment, encode(scenario_deployment("dep-5", "paper-5")))
     held = _diag_of(diags, "dep-5", "hold", min_time=0.3)
     assert held.dof == 6 and len(held.q) == 6
     _check_commands_echo_states(states, commands, "dep-5", 6)
@@ -184,7 +131,7 @@ def test_lockstep_tracking_then_redeploy_to_fewer_joints(stack, session):
     assert service < 0.02
     assert 0.5 * offline < service < 1.5 * offline + 1e-3, (service, offline)
 
-    session.put(keys.deployment, encode(_deployment("dep-1", "paper-1")))
+    session.put(keys.deployment, encode(scenario_deployment("dep-1", "paper-1")))
     first = _diag_of(diags, "dep-1")
     assert first.dof == 4
     assert wait_for(lambda: states.last(lambda s: s.deployment_id == "dep-1"), "states of dep-1").q.shape == (4,)
@@ -207,8 +154,8 @@ def test_two_robots_share_one_bus_without_crosstalk(stack, session):
     diag_a, diag_b = Recorder(session, ka.diagnostics, Diagnostics), Recorder(session, kb.diagnostics, Diagnostics)
     _alive(session, "a", "plant", "controller")
     _alive(session, "b", "plant", "controller")
-    session.put(ka.deployment, encode(_deployment("dep-a", "paper-1")))
-    session.put(kb.deployment, encode(_deployment("dep-b", "paper-5")))
+    session.put(ka.deployment, encode(scenario_deployment("dep-a", "paper-1")))
+    session.put(kb.deployment, encode(scenario_deployment("dep-b", "paper-5")))
     wait_for(lambda: diag_a.last(lambda d: d.deployment_id == "dep-a" and d.cycles > 300), "robot a running")
     wait_for(lambda: diag_b.last(lambda d: d.deployment_id == "dep-b" and d.cycles > 300), "robot b running")
     assert {c.deployment_id for c in cmd_a.snapshot()} == {"dep-a"}
@@ -221,7 +168,7 @@ def test_two_robots_share_one_bus_without_crosstalk(stack, session):
         assert d.mode == "hold" and d.error_norm < 0.01
     assert diag_a.last().loop_us_p50 > 0
     # re-tune robot b (same assembly, new settings): its plant relabels without a rebuild
-    retuned = _deployment("dep-b2", "paper-5")
+    retuned = scenario_deployment("dep-b2", "paper-5")
     retuned = DeploymentMsg(retuned.id, retuned.assembly, {**retuned.settings, "kappa_init": 60.0}, retuned.plant,
                             0.0)
     cycles_b = diag_b.last().cycles
@@ -238,7 +185,7 @@ def test_streamed_reference_followed_and_out_of_limit_refused(stack, session):
     stack.controller(robot)
     diags = Recorder(session, keys.diagnostics, Diagnostics)
     _alive(session, robot, "plant", "controller")
-    session.put(keys.deployment, encode(_deployment("dep-s", "paper-1")))
+    session.put(keys.deployment, encode(scenario_deployment("dep-s", "paper-1")))
     held = _diag_of(diags, "dep-s", "hold", min_time=0.5)
     limits = _model("paper-1").limits
     target = np.array(held.q_d)
@@ -291,7 +238,7 @@ def test_streamed_reference_followed_and_out_of_limit_refused(stack, session):
     outside[2] = limits.position_lower[2] - 0.2
     session.put(keys.trajectory, encode(TrajectoryRequest("move", target=outside.tolist())))
     wait_for(lambda: diags.last(lambda d: "trajectory_refused" in d.flags), "the refused move")
-    broken = _deployment("dep-broken", "paper-1")
+    broken = scenario_deployment("dep-broken", "paper-1")
     broken = DeploymentMsg(broken.id, broken.assembly, {**broken.settings, "rate_hz": -5.0}, broken.plant, 0.0)
     session.put(keys.deployment, encode(broken))
     rejected = wait_for(lambda: diags.last(lambda d: "deployment_rejected" in d.flags), "the rejected deployment")
@@ -307,7 +254,7 @@ def test_bus_survives_the_anchor_peer_dying_and_restarting(stack, port):
     wait_for(lambda: "running 'paper-1'" in stack.log("plant-1"), "the first plant")
     stack.controller(robot)
     sess = bus.open_session(port=port)
-    deployment = encode(_deployment("dep-p", "paper-1"))
+    deployment = encode(scenario_deployment("dep-p", "paper-1"))
     # what config_api does for late joiners: a liveliness token, and answers to deployment queries
     queryable = sess.declare_queryable(keys.deployment, lambda query: query.reply(keys.deployment, deployment))
     token = sess.liveliness().declare_token(keys.alive("config_api"))
