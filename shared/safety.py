@@ -40,8 +40,11 @@ def guard_torque(tau: np.ndarray, last: np.ndarray, limit: np.ndarray, max_step:
     u = np.asarray(tau, dtype=float)
     if u.shape != limit.shape:
         raise InputError("plant torque guard", f"torque of shape {u.shape}, the robot has {limit.size} joints")
-    u = np.clip(np.clip(u, last - max_step, last + max_step), -limit, limit)
-    if not np.all(np.isfinite(u)) or np.any(np.abs(u) > limit):
+    u = np.maximum(u, last - max_step)  # one new array, then in place (NaN propagates to the check)
+    np.minimum(u, last + max_step, out=u)
+    np.minimum(u, limit, out=u)
+    np.maximum(u, -limit, out=u)
+    if not (np.isfinite(u).all() and (np.abs(u) <= limit).all()):
         raise InputError("plant torque guard", "torque is not finite or not within the torque limits")
     return u
 
