@@ -35,7 +35,7 @@ import zenoh
 from services.bus import close_session, on_network_thread, open_session, wait_alive
 from services.cli.deploy import deploy_and_wait
 from services.cli.up import stack_services
-from services.compose import Stack, free_port
+from services.compose import Stack, free_port, highest_rt_priority, realtime_threads
 from services.config_api.auth import auth_headers
 from shared.errors import InputError
 from shared.keys import robot_keys
@@ -104,9 +104,12 @@ class BenchStack:
         self.keys = robot_keys(robot)
         self.api_port = free_port()
         env = {**os.environ, "MRRCTL_ZENOH_PORT": str(free_port()), "PYTHONUNBUFFERED": "1"}
-        self.session = open_session(port=int(env["MRRCTL_ZENOH_PORT"]))
+        services = stack_services(robot, clock, self.api_port, workdir / f"{robot}.sqlite3")
+        with realtime_threads(highest_rt_priority(services)) as granted:  # stamps as prompt as the loop
+            self.session = open_session(port=int(env["MRRCTL_ZENOH_PORT"]))
+        self.rt_priority = highest_rt_priority(services) if granted else 0
         self.out = io.StringIO()
-        self.stack = Stack(stack_services(robot, clock, self.api_port, workdir / f"{robot}.sqlite3"), env=env,
+        self.stack = Stack(services, env=env,
                            out=self.out, colour=False, liveliness=lambda key: wait_alive(self.session, key, 0.0))
         self.api = f"http://127.0.0.1:{self.api_port}"
 
@@ -154,7 +157,8 @@ def realtime(duration_s: float, workdir: Path) -> dict:
     late = sum(1 for k, t in state_at.items() if command_at.get(k, np.inf) - t > period)
     us = latency * 1e6
     cycles = after.cycles - before.cycles
-    return {"assembly": "panda", "rate_hz": 1.0 / period, "duration_s": duration_s, "states": len(state_at),
+    return {"assembly": "panda", "rate_hz": 1.0 / period, "duration_s": duration_s, "rt_priority": s.rt_priority,
+            "states": len(state_at),
             "state_rate_hz": len(state_at) / duration_s,
             "state_to_command_us_p50": float(np.percentile(us, 50)),
             "state_to_command_us_p99": float(np.percentile(us, 99)),
@@ -199,8 +203,14 @@ def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple
                       "what": "POST /assemblies -> first TorqueCommand of the new deployment, paper-2 <-> paper-5"}
 
 
-def transport_floor(duration_s: float, rate_hz: float = 1000.0) -> dict:
-    """Round trips to bench.echo on a private bus (see the module docstring)."""
+def transport_floor(duration_s: float, rt_priority: int, rate_hz: float = 1000.0) -> dict:
+    """Round trips to bench.echo on a private bus (see the module docstring), both ends under the
+    scheduler the control services had (SCHED_FIFO at ``rt_priority``; 0: the normal one)."""
+    with realtime_threads(rt_priority):  # the echo process, forked here, inherits it
+        return _round_trips(duration_s, rate_hz)
+
+
+def _round_trips(duration_s: float, rate_hz: float) -> dict:
     port = free_port()
     key = "mrrctl-bench/echo"
     session = open_session(port=port)
@@ -248,7 +258,7 @@ def run(args) -> dict:
     with tempfile.TemporaryDirectory(prefix="mrrctl-bench-") as tmp:
         rt = realtime(args.duration, Path(tmp))
         ls, redeploy = lockstep_and_redeploy(args.lockstep_s, args.redeploys, Path(tmp))
-    floor = transport_floor(args.floor_s)
+    floor = transport_floor(args.floor_s, rt["rt_priority"])
     measured = {"state_to_command_us_p99": rt["state_to_command_us_p99"],
                 "missed_cycles_fraction": rt["missed_cycles_fraction"], "realtime_factor": ls["realtime_factor"],
                 "redeploy_ms": redeploy["median_ms"]}

@@ -26,7 +26,7 @@ import numpy as np
 
 from services.bus import close_session, open_session, wait_alive
 from services.cli.up import stack_services
-from services.compose import Stack, free_port
+from services.compose import Stack, free_port, highest_rt_priority, realtime_threads
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, JointState, TorqueCommand, decode
@@ -161,16 +161,19 @@ def soak(seconds: float, workdir: Path) -> dict:
     port = free_port()
     env = {**os.environ, "MRRCTL_ZENOH_PORT": str(port), "PYTHONUNBUFFERED": "1", "MRRCTL_TOKEN": token}
     env.pop("MRRCTL_ZENOH_CONFIG", None)
-    session = open_session(port=port)
+    api_ports = {robot: free_port() for robot, _ in ROBOTS}
+    apis = {robot: f"http://127.0.0.1:{p}" for robot, p in api_ports.items()}
+    services = {robot: stack_services(robot, "realtime", api_port, workdir / f"{robot}.sqlite3")
+                for robot, api_port in api_ports.items()}
+    with realtime_threads(highest_rt_priority(services[ROBOTS[0][0]])):  # robot A's stamps keep pace
+        session = open_session(port=port)
     out = io.StringIO()
-    stacks, apis, watches = [], {}, {}
+    stacks, watches = [], {}
     stop = threading.Event()
     try:
         for robot, _ in ROBOTS:
-            api_port = free_port()
-            apis[robot] = f"http://127.0.0.1:{api_port}"
-            stack = Stack(stack_services(robot, "realtime", api_port, workdir / f"{robot}.sqlite3"), env=env, out=out,
-                          colour=False, liveliness=lambda key: wait_alive(session, key, 0.0))
+            stack = Stack(services[robot], env=env, out=out, colour=False,
+                          liveliness=lambda key: wait_alive(session, key, 0.0))
             stack.start()
             stacks.append((robot, stack))
             watches[robot] = Watch(session, robot, stamp=robot == ROBOTS[0][0])

@@ -6,6 +6,9 @@
 # The plant and the controller each keep to a CPU of their own (cpuset; MRRCTL_PLANT_CPUS and
 # MRRCTL_CONTROLLER_CPUS change them, "" lets a service run anywhere): on a 2-core machine this
 # halves the controller's missed cycles (`mrrctl bench loop`), as its caches stay warm between cycles.
+# Both also run under SCHED_FIFO (rt_priority; MRRCTL_RT_PRIORITY, 0 turns it off), so that an API
+# request or a deployment being computed does not delay a cycle; without the permission to (root,
+# CAP_SYS_NICE or `ulimit -r`) the launcher says so and runs them under the normal scheduler.
 services:
   plant:
     command: ["${PYTHON}", "-m", "services.plant_sim", "--robot", "${ROBOT}", "--clock", "${CLOCK:-realtime}"]
@@ -16,6 +19,7 @@ services:
       timeout_s: 60
     stop_signal: SIGINT
     cpuset: "${MRRCTL_PLANT_CPUS:-0}"
+    rt_priority: "${MRRCTL_RT_PRIORITY:-50}"
 
   controller:
     command: ["${PYTHON}", "-m", "services.controller", "--robot", "${ROBOT}", "--clock", "${CLOCK:-realtime}"]
@@ -26,6 +30,7 @@ services:
       timeout_s: 60
     stop_signal: SIGINT
     cpuset: "${MRRCTL_CONTROLLER_CPUS:-1}"
+    rt_priority: "${MRRCTL_RT_PRIORITY:-50}"
 
   config_api:
     command: ["${PYTHON}", "-m", "services.config_api", "--robot", "${ROBOT}", "--host", "127.0.0.1",

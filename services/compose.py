@@ -17,6 +17,9 @@ The file follows docker compose's shape, for processes instead of containers::
         stop_grace_s: 5
         cpuset: "1"                     # CPUs it may run on ("0-3", "0,2"); "" or absent: any.
                                         #   CPUs this machine lacks are left out (none left: any)
+        rt_priority: 50                 # SCHED_FIFO at this priority (1-99; 0 or absent: the normal
+                                        #   scheduler), as a real-time control thread is run; needs
+                                        #   CAP_SYS_NICE or an rtprio limit, else it runs normally
 
 ``Stack`` starts the services in dependency order, prefixes (and colours, on a terminal) their
 output lines, supervises them, and stops them in reverse order.
@@ -31,6 +34,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TextIO
@@ -42,9 +46,11 @@ from shared.errors import InputError
 
 READY_KINDS = ("log", "http", "liveliness")
 _VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
-_SERVICE_KEYS = {"command", "environment", "depends_on", "ready", "restart", "stop_signal", "stop_grace_s", "cpuset"}
+_SERVICE_KEYS = {"command", "environment", "depends_on", "ready", "restart", "stop_signal", "stop_grace_s", "cpuset",
+                "rt_priority"}
 _CPU_RANGE = re.compile(r"(\d+)(?:-(\d+))?")
 MAX_CPU = 4095  # the highest CPU number a cpuset may name
+MAX_RT_PRIORITY = 99  # SCHED_FIFO priorities are 1..99 on Linux
 _COLOURS = ("36", "33", "35", "32", "34", "31")
 
 
@@ -66,6 +72,7 @@ class ServiceSpec:
     stop_signal: int = signal.SIGTERM
     stop_grace_s: float = 5.0
     cpuset: frozenset[int] = frozenset()  # empty: any CPU
+    rt_priority: int = 0  # SCHED_FIFO priority; 0: the normal scheduler
 
 
 class StackError(RuntimeError):
@@ -105,6 +112,15 @@ def _cpuset(text: str, where: str) -> frozenset[int]:
             raise InputError(where, f"{part!r}: CPU numbers go up to {MAX_CPU}")
         cpus.update(range(int(m.group(1)), int(m.group(2) or m.group(1)) + 1))
     return frozenset(cpus)
+
+
+def _rt_priority(text: str, where: str) -> int:
+    """``"50"`` -> 50; ``""`` or ``"0"`` -> 0 (the normal scheduler)."""
+    if not text.strip():
+        return 0
+    if not re.fullmatch(r"\d+", text.strip()) or int(text) > MAX_RT_PRIORITY:
+        raise InputError(where, f"must be a whole number from 0 to {MAX_RT_PRIORITY}, got {text!r}")
+    return int(text)
 
 
 def _service(name: str, data, variables: dict, where: str) -> ServiceSpec:
@@ -155,7 +171,8 @@ def _service(name: str, data, variables: dict, where: str) -> ServiceSpec:
         raise InputError(f"{where}.stop_grace_s", f"must be a positive number of seconds, got {grace!r}")
     cpuset = _cpuset(substitute(str(data.get("cpuset", "")), variables, f"{where}.cpuset"), f"{where}.cpuset")
     return ServiceSpec(name, command, env, depends, ready, max_restarts, getattr(signal, stop_name), float(grace),
-                       cpuset)
+                       cpuset, _rt_priority(substitute(str(data.get("rt_priority", "0")), variables,
+                                                       f"{where}.rt_priority"), f"{where}.rt_priority"))
 
 
 def load_compose(path: str | Path, variables: dict) -> tuple[ServiceSpec, ...]:
@@ -197,6 +214,39 @@ def load_compose(path: str | Path, variables: dict) -> tuple[ServiceSpec, ...]:
 # ---------------------------------------------------------------------------------------------
 # Running it
 # ---------------------------------------------------------------------------------------------
+def set_realtime(pid: int, priority: int) -> bool:
+    """SCHED_FIFO at ``priority`` for the thread ``pid`` (0: the calling one); False where the OS has
+    no such policy or refuses it. A process that is gone already counts as done (its supervisor tells)."""
+    if not hasattr(os, "SCHED_FIFO"):
+        return False
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError:
+        return False
+    except ProcessLookupError:
+        pass
+    return True
+
+
+def highest_rt_priority(services: tuple[ServiceSpec, ...]) -> int:
+    """The SCHED_FIFO priority a stack's real-time services run at (0: none asks for one)."""
+    return max((spec.rt_priority for spec in services), default=0)
+
+
+@contextmanager
+def realtime_threads(priority: int):
+    """Threads started inside run under SCHED_FIFO at ``priority`` (e.g. a Zenoh session's network
+    threads, opened here so that an observer keeps pace with real-time services); the calling thread
+    gets its own policy back on leaving. Yields whether the policy was granted (0: nothing is done)."""
+    before = (os.sched_getscheduler(0), os.sched_getparam(0)) if priority and hasattr(os, "SCHED_FIFO") else None
+    granted = before is not None and set_realtime(0, priority)
+    try:
+        yield granted
+    finally:
+        if granted:
+            os.sched_setscheduler(0, *before)
+
+
 def free_port() -> int:
     """A TCP port free on the loopback now: for stacks run side by side (tests, benchmarks)."""
     with socket.socket() as s:
@@ -225,6 +275,7 @@ class _Running:
                                         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                         stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
         self._pin(self.process.pid)
+        self._prioritise(self.process.pid)
         self._reader = threading.Thread(target=self._read, args=(self.process,), daemon=True,
                                         name=f"log-{self.spec.name}")
         self._reader.start()
@@ -241,6 +292,12 @@ class _Running:
                 os.sched_setaffinity(pid, cpus)
             except ProcessLookupError:  # it died at once: supervision reports that
                 pass
+
+    def _prioritise(self, pid: int) -> None:
+        """Run the new process (still one thread: its later threads inherit this) under SCHED_FIFO."""
+        if self.spec.rt_priority and not set_realtime(pid, self.spec.rt_priority):
+            self._write(f"rt_priority {self.spec.rt_priority}: not permitted here (needs CAP_SYS_NICE or an "
+                        "rtprio limit), running under the normal scheduler")
 
     def _read(self, process: subprocess.Popen) -> None:
         pattern = re.compile(self.spec.ready.target) if self.spec.ready and self.spec.ready.kind == "log" else None

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import os
+import subprocess
 import sys
 import textwrap
 import threading
@@ -12,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from services.compose import Stack, StackError, load_compose, substitute
+from services.compose import Stack, StackError, highest_rt_priority, load_compose, realtime_threads, substitute
 from shared.errors import InputError
 from stacks import COMPOSE, gone
 
@@ -59,6 +60,9 @@ def test_substitution_defaults_and_missing_variables():
     ("a: {command: [x], cpuset: 'one'}", "services.a.cpuset", "'one' is not a CPU number"),
     ("a: {command: [x], cpuset: '3-1'}", "services.a.cpuset", "'3-1'"),
     ("a: {command: [x], cpuset: '0-99999999'}", "services.a.cpuset", "go up to 4095"),
+    ("a: {command: [x], rt_priority: high}", "services.a.rt_priority", "whole number from 0 to 99"),
+    ("a: {command: [x], rt_priority: 100}", "services.a.rt_priority", "got '100'"),
+    ("a: {command: [x], rt_priority: -1}", "services.a.rt_priority", "got '-1'"),
 ])
 def test_bad_compose_files_name_the_field(tmp_path, body, where, words):
     path = write(tmp_path, f"services:\n  {body}\n")
@@ -87,6 +91,63 @@ def test_cpuset_pins_a_service_and_a_missing_cpu_is_left_out(tmp_path):
     assert f"free    | cpus {every}" in text
     shipped = load_compose(COMPOSE, {"PYTHON": "p", "ROBOT": "r", "API_PORT": 1, "DB": "d"})
     assert {s.name: s.cpuset for s in shipped} == {"plant": {0}, "controller": {1}, "config_api": frozenset()}
+
+
+def fifo_permitted() -> bool:
+    """Whether this machine lets a process take SCHED_FIFO (tried in a throwaway one)."""
+    code = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+def test_rt_priority_runs_a_service_and_its_later_threads_under_sched_fifo(tmp_path):
+    shown = ("import os, threading, time; t = threading.Thread(target=lambda: print('policies', "
+             "os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)); t.start(); t.join(); time.sleep(60)")
+    path = write(tmp_path, f"""
+        services:
+          realtime: {{command: {py(shown)}, rt_priority: "${{PRIORITY}}", ready: {{log: policies}}}}
+          normal: {{command: {py(shown)}, ready: {{log: policies}}}}
+        """)
+    out = io.StringIO()
+    stack = Stack(load_compose(path, {"PRIORITY": "50"}), out=out, colour=False)
+    try:
+        stack.start()
+    finally:
+        stack.stop()
+    text = out.getvalue()
+    assert f"normal   | policies {os.SCHED_OTHER} 0" in text
+    if fifo_permitted():
+        assert f"realtime | policies {os.SCHED_FIFO} 50" in text
+    else:
+        assert "realtime | rt_priority 50: not permitted here" in text
+        assert f"realtime | policies {os.SCHED_OTHER} 0" in text
+    shipped = load_compose(COMPOSE, {"PYTHON": "p", "ROBOT": "r", "API_PORT": 1, "DB": "d"})
+    assert {s.name: s.rt_priority for s in shipped} == {"plant": 50, "controller": 50, "config_api": 0}
+    assert highest_rt_priority(shipped) == 50 and highest_rt_priority(()) == 0
+
+
+def test_realtime_threads_reach_threads_started_inside_and_the_caller_gets_its_policy_back():
+    seen = {}
+
+    def policy() -> tuple[int, int]:
+        return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+
+    def caller() -> None:  # not pytest's own thread: that one keeps its policy whatever happens
+        seen["before"] = policy()
+        with realtime_threads(7) as granted:
+            inner = threading.Thread(target=lambda: seen.setdefault("inner", policy()))
+            inner.start()
+            inner.join()
+        seen["granted"], seen["after"] = granted, policy()
+        with realtime_threads(0) as nothing:
+            seen["zero"] = nothing, policy()
+
+    thread = threading.Thread(target=caller)
+    thread.start()
+    thread.join()
+    normal = (os.SCHED_OTHER, 0)
+    assert seen["before"] == normal and seen["after"] == normal and seen["zero"] == (False, normal)
+    assert seen["granted"] == fifo_permitted()
+    assert seen["inner"] == ((os.SCHED_FIFO, 7) if seen["granted"] else normal)
 
 
 def test_dependency_order_readiness_prefixes_and_clean_stop(tmp_path):
