@@ -49,15 +49,16 @@ def wait_gone(pids: list[int], timeout_s: float = 10.0) -> bool:
 
 class PrivateBus:
     """A private Zenoh anchor port, the environment that puts services on it (with a private, at first
-    absent, config_api token file instead of the user's), and a test session."""
+    absent, config_api token file instead of the user's), and a test session (None with
+    ``session=False``: then the first service takes the anchor port)."""
 
-    def __init__(self):
+    def __init__(self, session: bool = True):
         self.port = free_port()
         self._home = tempfile.mkdtemp(prefix="mrrctl-test-")
         self.env = {**{k: v for k, v in os.environ.items() if k != "MRRCTL_TOKEN"},
                     "MRRCTL_ZENOH_PORT": str(self.port), "PYTHONUNBUFFERED": "1",
                     "MRRCTL_TOKEN_FILE": os.path.join(self._home, "token")}
-        self.session = open_session(port=self.port)
+        self.session = open_session(port=self.port) if session else None
 
     def write_tokens(self, text: str) -> Path:
         """Give the services' token file these lines (``NAME:SECRET`` or ``SECRET``), mode 0600."""
@@ -68,7 +69,8 @@ class PrivateBus:
         return path
 
     def close(self) -> None:
-        close_session(self.session)
+        if self.session is not None:
+            close_session(self.session)
         shutil.rmtree(self._home, ignore_errors=True)
 
 

@@ -2,6 +2,7 @@
 config_api of deploy/compose.yaml, driven over HTTP and watched on the bus; then ``mrrctl up``."""
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -9,11 +10,13 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
+from services.bus import close_session, open_session
 from services.cli.deploy import deploy_and_wait
 from services.cli.main import main as mrrctl
 from shared.simulation import named_trajectory, scenario_trajectories
@@ -198,31 +201,25 @@ def children(pid: int) -> list[int]:
     return kids
 
 
-def test_mrrctl_up_lockstep_deploys_and_stops_on_sigint(tmp_path):
-    bus = PrivateBus()
-    port = free_port()
-    up = subprocess.Popen([sys.executable, "-m", "services.cli.main", "up", "--lockstep", "--robot", "e2e-up",
-                           "--port", str(port), "--db", str(tmp_path / "up.sqlite3")],
+@contextlib.contextmanager
+def mrrctl_up(bus: PrivateBus, robot: str, port: int, db: Path, *options: str):
+    """``mrrctl up --lockstep`` on the private bus, running (its services started and the assembly
+    deployed): yields the launcher, its output lines so far and its services' pids. On leaving, a
+    launcher still running is killed with its services; none of them may be left."""
+    up = subprocess.Popen([sys.executable, "-m", "services.cli.main", "up", "--lockstep", "--robot", robot,
+                           "--port", str(port), "--db", str(db), *options],
                           env=bus.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(up.stdout), daemon=True)
     reader.start()
     services = []
     try:
-        diagnostics = inbox(bus.session, robot_keys("e2e-up").diagnostics, Diagnostics)
         deadline = time.monotonic() + 90
         while not any("running; Ctrl-C stops everything" in line for line in lines):
             assert up.poll() is None and time.monotonic() < deadline, "".join(lines)
             time.sleep(0.1)
         services = children(up.pid)
-        assert len(services) == 3
-        active = httpx.get(f"http://127.0.0.1:{port}/deployment").json()["active"]
-        assert active["assembly_name"] == "paper-5"
-        seen = first(diagnostics, lambda d: d.deployment_id == active["id"] and d.cycles > 100, 30.0)
-        assert seen.dof == 6
-        diagnostics.close()
-        up.send_signal(signal.SIGINT)
-        assert up.wait(30) == 0, "".join(lines)
+        yield up, lines, services
     finally:
         if up.poll() is None:  # the test failed with the launcher running: its services die with it
             services = services or children(up.pid)
@@ -233,7 +230,75 @@ def test_mrrctl_up_lockstep_deploys_and_stops_on_sigint(tmp_path):
                     os.kill(pid, signal.SIGKILL)
                 except ProcessLookupError:
                     pass
-        bus.close()
-    reader.join(5)
+        reader.join(5)
     assert wait_gone(services), "".join(lines)
+
+
+def test_mrrctl_up_lockstep_deploys_and_stops_on_sigint(tmp_path):
+    bus = PrivateBus()
+    port = free_port()
+    try:
+        with mrrctl_up(bus, "e2e-up", port, tmp_path / "up.sqlite3") as (up, lines, services):
+            diagnostics = inbox(bus.session, robot_keys("e2e-up").diagnostics, Diagnostics)
+            assert len(services) == 3
+            active = httpx.get(f"http://127.0.0.1:{port}/deployment").json()["active"]
+            assert active["assembly_name"] == "paper-5"
+            seen = first(diagnostics, lambda d: d.deployment_id == active["id"] and d.cycles > 100, 30.0)
+            assert seen.dof == 6
+            diagnostics.close()
+            up.send_signal(signal.SIGINT)
+            assert up.wait(30) == 0, "".join(lines)
+    finally:
+        bus.close()
     assert "stopped" in lines[-1]
+
+
+def test_mrrctl_up_secure_runs_every_service_with_its_identity_on_the_tls_bus(tmp_path):
+    bus = PrivateBus(session=False)  # the secure stack takes the anchor port, over TLS
+    port, certdir, keys = free_port(), tmp_path / "pki", robot_keys("e2e-secure")
+    try:
+        with mrrctl_up(bus, "e2e-secure", port, tmp_path / "secure.sqlite3", "--secure", str(certdir)) \
+                as (up, lines, services):
+            assert any(f"secure bus: identities created in {certdir}" in line for line in lines), "".join(lines)
+            configs = {}
+            for pid in services:
+                with open(f"/proc/{pid}/environ", "rb") as f:
+                    env = dict(v.split(b"=", 1) for v in f.read().split(b"\0") if b"=" in v)
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    name = f.read().split(b"\0")[2].decode().rsplit(".", 1)[1]  # python -m services.<name>
+                configs[name] = env[b"MRRCTL_ZENOH_CONFIG"].decode()
+            assert configs == {"plant_sim": str(certdir / "plant.json5"),
+                               "controller": str(certdir / "controller.json5"),
+                               "config_api": str(certdir / "config_api.json5")}
+            client = open_session(certdir / "client.json5", port=bus.port)
+            plain_session = open_session(port=bus.port)  # a plain-TCP peer on the same port
+            try:
+                diagnostics = inbox(client, keys.diagnostics, Diagnostics)
+                plain = inbox(plain_session, keys.diagnostics, Diagnostics)
+                seen = first(diagnostics, lambda d: d.mode == "trajectory" and d.cycles > 100, 30.0)
+                assert seen.dof == 6 and seen.deployment_id
+                assert plain.items == [] and list(plain_session.info.peers_zid()) == []
+                diagnostics.close()
+                plain.close()
+            finally:
+                close_session(client)
+                close_session(plain_session)
+            up.send_signal(signal.SIGINT)
+            assert up.wait(30) == 0, "".join(lines)
+        # the second start reads the identities made by the first
+        with mrrctl_up(bus, "e2e-secure", port, tmp_path / "secure.sqlite3", "--secure", str(certdir),
+                       "--assembly", "none") as (up, lines, _):
+            assert any(f"secure bus: identities read from {certdir}" in line for line in lines), "".join(lines)
+            up.send_signal(signal.SIGINT)
+            assert up.wait(30) == 0, "".join(lines)
+    finally:
+        bus.close()
+
+
+def test_mrrctl_up_secure_refuses_a_service_without_a_bus_identity(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MRRCTL_TOKEN_FILE", str(tmp_path / "token"))
+    compose = tmp_path / "compose.yaml"
+    compose.write_text("services:\n  plant: {command: [x]}\n  logger: {command: [x]}\n")
+    assert mrrctl(["up", "--compose", str(compose), "--secure", str(tmp_path / "pki"), "--assembly", "none"]) == 2
+    assert "--secure: service(s) ['logger'] have no bus identity" in capsys.readouterr().err
+    assert not (tmp_path / "pki").exists()

@@ -254,9 +254,13 @@ def test_after_a_stall_the_controller_answers_the_newest_state_only():
 def test_soak_bench_runs_briefly(tmp_path):
     """bench/soak.py end to end for a few seconds: two stacks, the API burst, the report's fields."""
     from bench.soak import ROBOTS, soak
-    result = soak(5.0, tmp_path)
+    result = soak(5.0, tmp_path, watchdog_periods=100)
     assert all(result["alive"].values()), result["alive"]
     assert set(result["robots"]) == {robot for robot, _ in ROBOTS}
     assert all(r["cycles"] > 0 for r in result["robots"].values())
+    assert result["watchdog_ms"] == pytest.approx(200.0)  # 100 periods at 500 Hz, both robots
+    assert result["host_stalls"]["limit_ms"] == pytest.approx(200.0) and result["host_stalls"]["worst_ms"] >= 0
+    a = result["robots"][ROBOTS[0][0]]
+    assert a["states"] > 0 and 0 <= a["lost_in_transport_fraction"] <= a["lost_fraction"]
     assert set(result["api"]["post_invalid_assembly"]["status"]) == {"422"}
     assert all(m["growth_mb"] is not None for m in result["memory"].values())

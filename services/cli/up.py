@@ -1,8 +1,13 @@
-"""``mrrctl up [--lockstep] [--assembly FILE] [--robot NAME] [--port N]``: run the whole stack of
-deploy/compose.yaml (plant, controller, config_api) and deploy an assembly; Ctrl-C stops it all."""
+"""``mrrctl up [--lockstep] [--assembly FILE] [--robot NAME] [--port N] [--secure DIR]``: run the whole
+stack of deploy/compose.yaml (plant, controller, config_api) and deploy an assembly; Ctrl-C stops it all.
+
+With ``--secure DIR`` the bus is the TLS mesh of deploy/zenoh/secure/ (mutual authentication and the
+access-control policy): each service runs with its own identity, ``DIR/<service>.json5``, and the
+launcher with ``DIR/client.json5``. A DIR without certificates gets the demo PKI first."""
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 import threading
@@ -10,9 +15,10 @@ from pathlib import Path
 
 import httpx
 
-from services.bus import close_session, open_session, stop_on_signals, wait_alive
+from services.bus import CONFIG_ENV, close_session, open_session, stop_on_signals, wait_alive
 from services.compose import ServiceSpec, Stack, StackError, load_compose
 from services.config_api.auth import TOKEN_ENV, auth_headers, ensure_token_file, load_tokens
+from services.security.certs import IDENTITIES, make_demo_pki
 from shared.assembly import resolve_assembly
 from shared.errors import InputError
 from shared.keys import check_robot_name
@@ -39,6 +45,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--port", type=int, default=8000, help="config_api HTTP port (default 8000)")
     p.add_argument("--db", default="mrrctl.sqlite3", help="config_api SQLite file (default ./mrrctl.sqlite3)")
     p.add_argument("--compose", type=Path, default=COMPOSE_FILE, help="compose file (default deploy/compose.yaml)")
+    p.add_argument("--secure", type=Path, metavar="DIR",
+                   help="run on the TLS bus with the identities in DIR (made there first if it has none)")
 
 
 def stack_services(robot: str, clock: str, api_port: int, db: str | Path,
@@ -59,6 +67,23 @@ def api_token() -> str:
     return f"API token from ${TOKEN_ENV}"
 
 
+def secure_services(services: tuple[ServiceSpec, ...], certdir: Path) -> tuple[tuple[ServiceSpec, ...], Path, str]:
+    """Each service on the TLS bus with the identity of its name; the launcher's own (client) config
+    and what was done. A ``certdir`` without certificates gets the demo PKI first."""
+    unknown = [spec.name for spec in services if spec.name not in IDENTITIES]
+    if unknown:
+        raise InputError("--secure", f"service(s) {unknown} have no bus identity; known: {list(IDENTITIES)}")
+    certdir = certdir.resolve()
+    configs = {identity: certdir / f"{identity}.json5" for identity in IDENTITIES}
+    made = not all(path.is_file() for path in configs.values())
+    if made:
+        configs = make_demo_pki(certdir)
+    secured = tuple(dataclasses.replace(spec, environment={**spec.environment, CONFIG_ENV: str(configs[spec.name])})
+                    for spec in services)
+    return secured, configs["client"], (f"secure bus: identities {'created in' if made else 'read from'} {certdir}; "
+                                        f"other bus users: {CONFIG_ENV}={configs['client']}")
+
+
 def run(args: argparse.Namespace) -> int:
     check_robot_name(args.robot)
     if not 0 < args.port < 65536:
@@ -67,11 +92,16 @@ def run(args: argparse.Namespace) -> int:
     token_note = api_token()
     services = stack_services(args.robot, "lockstep" if args.lockstep else "realtime", args.port, args.db,
                               args.compose)
+    own_config, notes = None, [token_note]
+    if args.secure is not None:
+        services, own_config, secure_note = secure_services(services, args.secure)
+        notes.append(secure_note)
     stop = threading.Event()
     stop_on_signals(stop)
-    session = open_session()
+    session = open_session(own_config)
     stack = Stack(services, liveliness=lambda key: wait_alive(session, key, 0.0))
-    stack.say(token_note)
+    for note in notes:
+        stack.say(note)
     try:
         stack.start(stop)
         if stop.is_set():
