@@ -109,8 +109,8 @@ class BenchStack:
             self.session = open_session(port=int(env["MRRCTL_ZENOH_PORT"]))
         self.rt_priority = highest_rt_priority(services) if granted else 0
         self.out = io.StringIO()
-        self.stack = Stack(services, env=env,
-                           out=self.out, colour=False, liveliness=lambda key: wait_alive(self.session, key, 0.0))
+        self.stack = Stack(services, env=env, out=self.out, colour=False,
+                           liveliness=lambda key: wait_alive(self.session, key, 0.0))
         self.api = f"http://127.0.0.1:{self.api_port}"
 
     def __enter__(self) -> "BenchStack":
@@ -158,8 +158,7 @@ def realtime(duration_s: float, workdir: Path) -> dict:
     us = latency * 1e6
     cycles = after.cycles - before.cycles
     return {"assembly": "panda", "rate_hz": 1.0 / period, "duration_s": duration_s, "rt_priority": s.rt_priority,
-            "states": len(state_at),
-            "state_rate_hz": len(state_at) / duration_s,
+            "states": len(state_at), "state_rate_hz": len(state_at) / duration_s,
             "state_to_command_us_p50": float(np.percentile(us, 50)),
             "state_to_command_us_p99": float(np.percentile(us, 99)),
             "state_to_command_us_max": float(us.max()), "missed_cycles_fraction": late / len(state_at),

@@ -1,9 +1,8 @@
 """The machine's own stalls: in a process of its own, one thread per CPU sleeps 5 ms at a time and
 records every wake-up that comes more than a threshold late (few wake-ups: it hardly loads the
-services it runs beside). Run above the services' SCHED_FIFO
-priority where permitted, it is delayed only by what no service can avoid either: the kernel, and
-on a virtual machine the host not running the VM (seen here: 30-60 ms gaps on an idle 2-core VM,
-on both CPUs at once).
+services it runs beside). Run above the services' SCHED_FIFO priority where permitted, it is
+delayed only by what no service can avoid either: the kernel, and on a virtual machine the host not
+running the VM (seen here: 30-60 ms gaps on an idle 2-core VM, on both CPUs at once).
 
 ``python -m bench.stalls THRESHOLD_MS RT_PRIORITY`` runs until its standard input closes, then prints
 the stalls as JSON; ``StallProbe`` runs it beside a benchmark."""
