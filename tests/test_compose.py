@@ -29,6 +29,17 @@ def py(code: str) -> str:
     return f'["{sys.executable}", "-u", "-c", "{code}"]'
 
 
+def started_and_stopped(path: Path, variables: dict) -> str:
+    """The output of the stack of ``path`` started (every service ready) and stopped again."""
+    out = io.StringIO()
+    stack = Stack(load_compose(path, variables), out=out, colour=False)
+    try:
+        stack.start()
+    finally:
+        stack.stop()
+    return out.getvalue()
+
+
 def test_shipped_compose_file_orders_services_and_substitutes():
     services = load_compose(COMPOSE, {"PYTHON": "/py", "ROBOT": "r1", "CLOCK": "lockstep", "API_PORT": 8123,
                                       "DB": "/tmp/x.sqlite3"})
@@ -79,13 +90,7 @@ def test_cpuset_pins_a_service_and_a_missing_cpu_is_left_out(tmp_path):
           missing: {{command: {py(shown)}, cpuset: "4095", ready: {{log: cpus}}}}
           free: {{command: {py(shown)}, cpuset: "", ready: {{log: cpus}}}}
         """)
-    out = io.StringIO()
-    stack = Stack(load_compose(path, {"CPUS": "0"}), out=out, colour=False)
-    try:
-        stack.start()
-    finally:
-        stack.stop()
-    text, every = out.getvalue(), sorted(os.sched_getaffinity(0))
+    text, every = started_and_stopped(path, {"CPUS": "0"}), sorted(os.sched_getaffinity(0))
     assert "pinned  | cpus [0]" in text
     assert f"missing | cpus {every}" in text and "missing | cpuset [4095]: no such CPU here" in text
     assert f"free    | cpus {every}" in text
@@ -107,13 +112,7 @@ def test_rt_priority_runs_a_service_and_its_later_threads_under_sched_fifo(tmp_p
           realtime: {{command: {py(shown)}, rt_priority: "${{PRIORITY}}", ready: {{log: policies}}}}
           normal: {{command: {py(shown)}, ready: {{log: policies}}}}
         """)
-    out = io.StringIO()
-    stack = Stack(load_compose(path, {"PRIORITY": "50"}), out=out, colour=False)
-    try:
-        stack.start()
-    finally:
-        stack.stop()
-    text = out.getvalue()
+    text = started_and_stopped(path, {"PRIORITY": "50"})
     assert f"normal   | policies {os.SCHED_OTHER} 0" in text
     if fifo_permitted():
         assert f"realtime | policies {os.SCHED_FIFO} 50" in text
