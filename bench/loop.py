@@ -5,7 +5,9 @@ separate processes on a private loopback Zenoh bus), as a third process sees it.
   every JointState and TorqueCommand on arrival: state->command latency per seq (the controller's
   work plus one more loopback hop than the state's), and the fraction of cycles whose command did not
   arrive within one control period of its state (lost ones included). The controller's own figures
-  (its latency window, missed deadlines) are reported beside them.
+  (its latency window, missed deadlines) are reported beside them, and so are the machine's own
+  stalls over the same time (``host_stalls``, bench/stalls.py). Both watchdogs are at 200 periods
+  here: a stall of the machine shows as the cycles it misses rather than ending the run.
 - ``lockstep``: paper-5 at 500 Hz following its named trajectory for ``--lockstep-s`` wall seconds:
   simulated seconds per wall second (read from the diagnostics: the bench adds no per-cycle load).
 - ``redeploy_ms``: from POST /assemblies to the first TorqueCommand of the new deployment, alternating
@@ -32,6 +34,7 @@ import httpx
 import numpy as np
 import zenoh
 
+from bench.stalls import StallProbe
 from services.bus import close_session, on_network_thread, open_session, wait_alive
 from services.cli.deploy import deploy_and_wait
 from services.cli.up import stack_services
@@ -45,6 +48,9 @@ ROOT = Path(__file__).resolve().parents[1]
 TARGETS = {"state_to_command_us_p99": 500.0, "missed_cycles_fraction": 0.001, "realtime_factor": 5.0,
            "redeploy_ms": 1000.0}
 WARMUP_S = 2.0  # after the trajectory starts, before anything is counted
+# realtime: both watchdogs at 200 ms, so that a stall of the machine (bench/stalls.py; 30-60 ms seen
+# on an idle VM here) counts as the missed cycles it causes instead of ending the run in a safe stop
+REALTIME_WATCHDOG_PERIODS = 200
 
 
 def add_arguments(parser) -> None:
@@ -54,11 +60,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--floor-s", type=float, default=10.0, help="transport floor measurement, s (default 10)")
 
 
-def _assembly(name: str, scenario: str) -> dict:
-    """An assembly body for POST /assemblies with the scenario's plant and control settings."""
+def assembly_body(name: str, scenario: str, watchdog_periods: int | None = None) -> dict:
+    """An assembly body for POST /assemblies with the scenario's plant and control settings, and
+    with both watchdogs (controller and plant) at ``watchdog_periods`` if given."""
     body = json.loads((ROOT / "deploy" / "assemblies" / f"{name}.json").read_text())
     data = json.loads((ROOT / "deploy" / "scenarios" / f"{scenario}.json").read_text())
-    return {**body, "settings": data["control"], "plant": data["plant"]}
+    settings, plant = dict(data["control"]), dict(data["plant"])
+    if watchdog_periods is not None:
+        settings["watchdog_periods"] = plant["watchdog_periods"] = watchdog_periods
+    return {**body, "settings": settings, "plant": plant}
 
 
 class Arrivals:
@@ -136,18 +146,20 @@ def _wait_for(predicate, timeout_s: float) -> None:
 
 def realtime(duration_s: float, workdir: Path) -> dict:
     with BenchStack("bench-realtime", "realtime", workdir) as s:
-        deployment = deploy_and_wait(s.api, _assembly("panda", "panda"), 60.0, "mrrctl bench loop")
+        deployment = deploy_and_wait(s.api, assembly_body("panda", "panda", REALTIME_WATCHDOG_PERIODS), 60.0, "mrrctl bench loop")
         states, commands = Arrivals(s.session, s.keys.state), Arrivals(s.session, s.keys.command)
         diagnostics = Latest(s.session, s.keys.diagnostics, Diagnostics)
         s.follow()
         time.sleep(WARMUP_S)
         _wait_for(lambda: diagnostics.last is not None, 10.0)
         before = diagnostics.last
+        probe = StallProbe(s.rt_priority, threshold_s=0.001)
         states.recording = commands.recording = True
         time.sleep(duration_s)
         states.recording = False
         time.sleep(0.1)  # the commands of the last states
         commands.recording = False
+        probe.stop()
         after = diagnostics.last
         for stamps in (states, commands, diagnostics):
             stamps.close()
@@ -165,12 +177,12 @@ def realtime(duration_s: float, workdir: Path) -> dict:
             "lost_commands": len(state_at) - latency.size,
             "controller_loop_us_p50": after.loop_us_p50, "controller_loop_us_p99": after.loop_us_p99,
             "controller_missed_deadlines_fraction": (after.missed_deadlines - before.missed_deadlines) / max(cycles, 1),
-            "controller_dropped": after.dropped}
+            "controller_dropped": after.dropped, "host_stalls": probe.summary(period)}
 
 
 def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple[dict, dict]:
     with BenchStack("bench-lockstep", "lockstep", workdir) as s:
-        deploy_and_wait(s.api, _assembly("paper-5", "paper-assemblies"), 60.0, "mrrctl bench loop")
+        deploy_and_wait(s.api, assembly_body("paper-5", "paper-assemblies"), 60.0, "mrrctl bench loop")
         diagnostics = Latest(s.session, s.keys.diagnostics, Diagnostics)  # its time: the latest state's
         s.follow()
         time.sleep(WARMUP_S)
@@ -190,7 +202,7 @@ def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple
         sub = s.session.declare_subscriber(s.keys.command, arrived)
         samples = []
         for k in range(redeploys):
-            body = _assembly("paper-2" if k % 2 == 0 else "paper-5", "paper-assemblies")
+            body = assembly_body("paper-2" if k % 2 == 0 else "paper-5", "paper-assemblies")
             start = time.perf_counter()
             answer = httpx.post(f"{s.api}/assemblies", json=body, timeout=30.0,
                                 headers=auth_headers()).raise_for_status().json()

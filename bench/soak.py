@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import collections
 import io
-import json
 import os
 import secrets
 import tempfile
@@ -30,6 +29,7 @@ import numpy as np
 
 from services.bus import close_session, on_network_thread, open_session, wait_alive
 from services.cli.up import stack_services
+from bench.loop import assembly_body
 from bench.stalls import StallProbe
 from services.compose import Stack, free_port, highest_rt_priority, realtime_threads
 from shared.control import ControlSettings
@@ -37,12 +37,12 @@ from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, JointState, TorqueCommand, decode
 
-ROOT = Path(__file__).resolve().parents[1]
 WARMUP_S = 3.0
 RSS_GROWTH_MB = 20.0
 LOST_FRACTION = 1e-3
 BURST_PERIOD_S = 0.05  # one burst of API requests this often
 ROBOTS = (("soak-a", "paper-5"), ("soak-b", "paper-1"))
+SCENARIO = "paper-assemblies"  # plant and control settings of both robots
 
 
 STALL_WINDOW_S = 0.5  # a state timeout seen this soon after a machine stall is put down to it
@@ -52,15 +52,6 @@ def add_arguments(parser) -> None:
     parser.add_argument("--minutes", type=float, default=10.0, help="soak duration, minutes (default 10)")
     parser.add_argument("--watchdog-periods", type=int, default=None, metavar="N",
                         help="controller and plant watchdogs, control periods (default: the scenario's)")
-
-
-def _body(assembly: str, watchdog_periods: int | None = None) -> dict:
-    body = json.loads((ROOT / "deploy" / "assemblies" / f"{assembly}.json").read_text())
-    scenario = json.loads((ROOT / "deploy" / "scenarios" / "paper-assemblies.json").read_text())
-    settings, plant = dict(scenario["control"]), dict(scenario["plant"])
-    if watchdog_periods is not None:
-        settings["watchdog_periods"] = plant["watchdog_periods"] = watchdog_periods
-    return {**body, "settings": settings, "plant": plant}
 
 
 def rss_mb(pid: int) -> float | None:
@@ -161,7 +152,7 @@ class Burst(threading.Thread):
 
     def run(self) -> None:
         invalid = [{"name": "broken", "modules": "not a list"}, {"name": "x" * 5000}, {"library": 3},
-                   {**_body("paper-1"), "settings": {"rate_hz": -1.0}}]
+                   {**assembly_body("paper-1", SCENARIO), "settings": {"rate_hz": -1.0}}]
         k = 0
         with httpx.Client(timeout=10.0) as client:
             while not self.stop.wait(BURST_PERIOD_S):
@@ -191,7 +182,7 @@ def soak(seconds: float, workdir: Path, watchdog_periods: int | None = None) -> 
     port = free_port()
     env = {**os.environ, "MRRCTL_ZENOH_PORT": str(port), "PYTHONUNBUFFERED": "1", "MRRCTL_TOKEN": token}
     env.pop("MRRCTL_ZENOH_CONFIG", None)
-    bodies = {robot: _body(assembly, watchdog_periods) for robot, assembly in ROBOTS}
+    bodies = {robot: assembly_body(assembly, SCENARIO, watchdog_periods) for robot, assembly in ROBOTS}
     settings = [ControlSettings.from_dict(body["settings"], f"soak {robot}") for robot, body in bodies.items()]
     watchdog_s = min(c.watchdog_periods / c.rate_hz for c in settings)  # the shortest of the two robots'
     api_ports = {robot: free_port() for robot, _ in ROBOTS}
