@@ -27,10 +27,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from services.bus import close_session, on_network_thread, open_session, wait_alive
-from services.cli.up import stack_services
 from bench.loop import assembly_body
 from bench.stalls import StallProbe
+from services.bus import close_session, on_network_thread, open_session, wait_alive
+from services.cli.up import stack_services
 from services.compose import Stack, free_port, highest_rt_priority, realtime_threads
 from shared.control import ControlSettings
 from shared.errors import InputError
@@ -43,8 +43,6 @@ LOST_FRACTION = 1e-3
 BURST_PERIOD_S = 0.05  # one burst of API requests this often
 ROBOTS = (("soak-a", "paper-5"), ("soak-b", "paper-1"))
 SCENARIO = "paper-assemblies"  # plant and control settings of both robots
-
-
 STALL_WINDOW_S = 0.5  # a state timeout seen this soon after a machine stall is put down to it
 
 
@@ -192,7 +190,7 @@ def soak(seconds: float, workdir: Path, watchdog_periods: int | None = None) -> 
     with realtime_threads(highest_rt_priority(services[ROBOTS[0][0]])):  # robot A's stamps keep pace
         session = open_session(port=port)
     out = io.StringIO()
-    stacks, watches = [], {}
+    stacks, watches, probe = [], {}, None
     stop = threading.Event()
     try:
         for robot, _ in ROBOTS:
@@ -202,7 +200,7 @@ def soak(seconds: float, workdir: Path, watchdog_periods: int | None = None) -> 
             stacks.append((robot, stack))
             watches[robot] = Watch(session, robot, stamp=robot == ROBOTS[0][0])
         headers = {"Authorization": f"Bearer {token}"}
-        for robot, assembly in ROBOTS:
+        for robot, _ in ROBOTS:
             answer = httpx.post(f"{apis[robot]}/assemblies", json=bodies[robot], headers=headers, timeout=60.0)
             deployment_id = answer.raise_for_status().json()["deployment_id"]
             _wait(lambda: (d := watches[robot].last) is not None and d.deployment_id == deployment_id
@@ -230,6 +228,8 @@ def soak(seconds: float, workdir: Path, watchdog_periods: int | None = None) -> 
         alive = {name: rss_end[name] is not None for name in pids}
     finally:
         stop.set()
+        if probe is not None:
+            probe.stop()
         for w in watches.values():
             w.close()
         for _, stack in reversed(stacks):

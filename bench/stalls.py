@@ -70,6 +70,9 @@ class StallProbe:
         return self._process.pid
 
     def stop(self) -> None:
+        """End the probe and read what it saw (once; later calls do nothing)."""
+        if self._process.returncode is not None:
+            return
         out, _ = self._process.communicate(timeout=30)
         for end, gap, cpu in json.loads(out):
             if end is None:

@@ -140,12 +140,18 @@ def stop_and_check(s: ServiceProcesses) -> None:
     assert not unclean, f"services that did not shut down cleanly on SIGINT: {unclean}"
 
 
+# This machine stalls now and then for 30-180 ms (bench/stalls.py), longer than the default
+# watchdogs (20 periods). A test that is not about the watchdogs keeps both above that.
+STALL_TOLERANT = {"watchdog_periods": 250}
+
+
 def scenario_deployment(dep_id: str, assembly: str, settings: dict | None = None,
                         plant: dict | None = None) -> DeploymentMsg:
-    """A deployment of a shipped assembly with SCENARIO's control and plant settings (``settings`` and
-    ``plant`` override some of them)."""
-    return DeploymentMsg(dep_id, load_assembly(assembly).to_dict(), {**SCENARIO.control.to_dict(), **(settings or {})},
-                         {**SCENARIO.plant.to_dict(), **(plant or {})}, time.time())
+    """A deployment of a shipped assembly with SCENARIO's control and plant settings and stall-tolerant
+    watchdogs (``settings`` and ``plant`` override some of them)."""
+    return DeploymentMsg(dep_id, load_assembly(assembly).to_dict(),
+                         {**SCENARIO.control.to_dict(), **STALL_TOLERANT, **(settings or {})},
+                         {**SCENARIO.plant.to_dict(), **STALL_TOLERANT, **(plant or {})}, time.time())
 
 
 @contextmanager

@@ -25,7 +25,7 @@ from shared.keys import robot_keys
 from shared.messages import Diagnostics, JointState, decode
 from shared.model import build_model
 from shared.simulation import load_scenario, run
-from stacks import ROOT, PrivateBus, free_port, shipped_stack, wait_gone
+from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, shipped_stack, wait_gone
 from waiting import Collector, wait_for
 
 ROBOT = "e2e"
@@ -67,8 +67,10 @@ def system(tmp_path_factory):
 
 
 def deploy(system, name: str) -> dict:
+    """POST a shipped assembly with the scenario's settings (stall-tolerant watchdogs) until active."""
     body = {**json.loads((ROOT / "deploy" / "assemblies" / f"{name}.json").read_text()),
-            "settings": SCENARIO_JSON["control"], "plant": SCENARIO_JSON["plant"]}
+            "settings": {**SCENARIO_JSON["control"], **STALL_TOLERANT},
+            "plant": {**SCENARIO_JSON["plant"], **STALL_TOLERANT}}
     return deploy_and_wait(system["api"], body, 60.0, "test")
 
 
