@@ -74,6 +74,7 @@ class CommandGate:
         self.trip_reason = ""
         self._grace_id: str | None = None  # the previous deployment, accepted until the new one commands
         self._pin_data: pin.Data | None = None
+        self._max_step: np.ndarray | None = None  # torque change allowed per period, set at deploy
 
     @property
     def dof(self) -> int | None:
@@ -101,6 +102,9 @@ class CommandGate:
             self.applied = np.zeros(deployment.model.dof)
         self.deployment = deployment
         self._pin_data = deployment.pin_model.createData()
+        limits = deployment.model.limits
+        self._max_step = (limits.torque_rate * deployment.period_s if self.limit_rate
+                          else np.full(limits.torque.shape, np.inf))
         self.periods_without_command = 0
         self.mode = "running" if keep_running else "waiting"
 
@@ -156,7 +160,7 @@ class CommandGate:
         reason = self.refusal(cmd)
         if reason is None:
             try:
-                u = guard_torque(cmd.tau, self.applied, self.deployment.model.limits.torque, self._max_step())
+                u = guard_torque(cmd.tau, self.applied, self.deployment.model.limits.torque, self._max_step)
             except InputError:
                 reason = "not_finite"
         if reason is not None:
@@ -181,11 +185,5 @@ class CommandGate:
         limits = d.model.limits
         damping = HOLD_DAMPING_FRACTION * limits.torque / limits.velocity
         u = gravity_torque(d.pin_model, self._pin_data, np.asarray(q, dtype=float)) - damping * np.asarray(qd, float)
-        self.applied = guard_torque(u, self.applied, limits.torque, self._max_step())
+        self.applied = guard_torque(u, self.applied, limits.torque, self._max_step)
         return self.applied.copy()
-
-    def _max_step(self) -> np.ndarray:
-        limits = self.deployment.model.limits
-        if not self.limit_rate:
-            return np.full(limits.torque.shape, np.inf)
-        return limits.torque_rate * self.deployment.period_s

@@ -22,11 +22,11 @@ from services.cli.main import main as mrrctl
 from shared.simulation import named_trajectory, scenario_trajectories
 from shared.assembly import load_assembly
 from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, decode
+from shared.messages import Diagnostics, JointState
 from shared.model import build_model
 from shared.simulation import load_scenario, run
 from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, shipped_stack, wait_gone
-from waiting import Collector, wait_for
+from waiting import Recorder, wait_for
 
 ROBOT = "e2e"
 SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV conditions: plant and control settings
@@ -34,12 +34,7 @@ SCENARIO_JSON = json.loads((ROOT / "deploy" / "scenarios" / "paper-assemblies.js
 TRACK_S = 4.0  # simulated seconds of the named trajectory compared with the offline run
 
 
-def inbox(session, key: str, cls) -> Collector:
-    """Decoded messages of one key, as they arrive."""
-    return Collector(session, key, lambda data: decode(data, cls))
-
-
-def first(collector: Collector, predicate, timeout_s: float, start: int = 0):
+def first(collector: Recorder, predicate, timeout_s: float, start: int = 0):
     """The first message from index ``start`` on that satisfies ``predicate``."""
     return wait_for(lambda: next((m for m in collector.items[start:] if predicate(m)), None), timeout_s=timeout_s)
 
@@ -50,11 +45,11 @@ def system(tmp_path_factory):
     port = free_port()
     stack, out = shipped_stack(bus, ROBOT, tmp_path_factory.mktemp("e2e") / "e2e.sqlite3", port)
     keys = robot_keys(ROBOT)
-    diagnostics, states, pids = inbox(bus.session, keys.diagnostics, Diagnostics), None, []
+    diagnostics, states, pids = Recorder(bus.session, keys.diagnostics, Diagnostics), None, []
     try:
         stack.start()
         pids += stack.pids
-        states = inbox(bus.session, keys.state, JointState)
+        states = Recorder(bus.session, keys.state, JointState)
         yield {"api": f"http://127.0.0.1:{port}", "bus": bus, "out": out, "diagnostics": diagnostics,
                "states": states}
     finally:
@@ -241,7 +236,7 @@ def test_mrrctl_up_lockstep_deploys_and_stops_on_sigint(tmp_path):
     port = free_port()
     try:
         with mrrctl_up(bus, "e2e-up", port, tmp_path / "up.sqlite3") as (up, lines, services):
-            diagnostics = inbox(bus.session, robot_keys("e2e-up").diagnostics, Diagnostics)
+            diagnostics = Recorder(bus.session, robot_keys("e2e-up").diagnostics, Diagnostics)
             assert len(services) == 3
             active = httpx.get(f"http://127.0.0.1:{port}/deployment").json()["active"]
             assert active["assembly_name"] == "paper-5"
@@ -275,8 +270,8 @@ def test_mrrctl_up_secure_runs_every_service_with_its_identity_on_the_tls_bus(tm
             client = open_session(certdir / "client.json5", port=bus.port)
             plain_session = open_session(port=bus.port)  # a plain-TCP peer on the same port
             try:
-                diagnostics = inbox(client, keys.diagnostics, Diagnostics)
-                plain = inbox(plain_session, keys.diagnostics, Diagnostics)
+                diagnostics = Recorder(client, keys.diagnostics, Diagnostics)
+                plain = Recorder(plain_session, keys.diagnostics, Diagnostics)
                 seen = first(diagnostics, lambda d: d.mode == "trajectory" and d.cycles > 100, 30.0)
                 assert seen.dof == 6 and seen.deployment_id
                 assert plain.items == [] and list(plain_session.info.peers_zid()) == []

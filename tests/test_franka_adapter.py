@@ -16,9 +16,9 @@ from services.adapters import franka
 from services.adapters.franka import FrankaAdapter, franka_torque, robot_state
 from shared.assembly import load_assembly
 from shared.errors import InputError
-from shared.messages import DeploymentMsg, JointState, ResumeRequest, TorqueCommand, decode, encode
+from shared.messages import DeploymentMsg, JointState, ResumeRequest, TorqueCommand, encode
 from stacks import PrivateBus
-from waiting import Collector, wait_for
+from waiting import Recorder, wait_for
 
 PANDA_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])  # N m, the Panda's datasheet
 RATE = np.full(7, 1000.0)  # N m/s
@@ -93,7 +93,7 @@ def rig():
     log = []
     adapter = FrankaAdapter("fr1", io, zenoh_port=bus.port, log=log.append)
     keys = adapter.plant.keys
-    states = Collector(bus.session, keys.state, lambda b: decode(b, JointState))
+    states = Recorder(bus.session, keys.state, JointState)
     pubs = SimpleNamespace(deployment=bus.session.declare_publisher(keys.deployment),
                            command=bus.session.declare_publisher(keys.command))
     wait_for(lambda: pubs.deployment.matching_status.matching and pubs.command.matching_status.matching)

@@ -238,7 +238,7 @@ def test_services_survive_a_garbage_flood_and_keep_control(stack):
         assert after.dropped.get(reason, 0) >= rounds[0] // 2, (reason, after.dropped)
     # every command that reached the bus from the controller was finite and within the limits
     limit = build_model(load_assembly("paper-1")).limits.torque
-    mine = [c for c in commands.snapshot() if c.deployment_id == "dep-h" and c.seq < 10 ** 9]
+    mine = [c for c in commands.items if c.deployment_id == "dep-h" and c.seq < 10 ** 9]
     assert mine and all(np.isfinite(c.tau).all() and np.all(np.abs(c.tau) <= limit) for c in mine)
     # the plant counted what it refused (logged every second)
     plant_log = wait_for(lambda: (log := stack.log(f"plant-{robot}")) and '"invalid"' in log and log, "plant counts")

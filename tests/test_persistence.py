@@ -17,9 +17,9 @@ import pytest
 from services.cli.deploy import deploy_and_wait
 from services.config_api.store import MIGRATIONS, Store
 from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, Diagnostics, decode
+from shared.messages import DeploymentMsg, Diagnostics
 from stacks import ROOT, PrivateBus, free_port, shipped_stack, wait_gone
-from waiting import Collector, wait_for
+from waiting import Recorder, wait_for
 
 ROBOT = "persist"
 SECRET = "persist-secret-0123456789"
@@ -155,8 +155,8 @@ def test_kill_9_of_the_config_api_restores_and_republishes_the_active_deployment
     assert second["uncertainty"] == OVERRIDE
     assert relative_mass_width(second) == pytest.approx([0.2] * 6, rel=1e-9)  # the override was applied
 
-    deployments = Collector(session, keys.deployment, lambda data: decode(data, DeploymentMsg))
-    diagnostics = Collector(session, keys.diagnostics, lambda data: decode(data, Diagnostics))
+    deployments = Recorder(session, keys.deployment, DeploymentMsg)
+    diagnostics = Recorder(session, keys.diagnostics, Diagnostics)
     try:
         api_pid = stacks["api"].pids[0]
         os.kill(api_pid, signal.SIGKILL)

@@ -21,11 +21,11 @@ from services.bus import open_session, wait_alive
 from shared.assembly import load_assembly
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, JointState, TorqueCommand, decode, encode
+from shared.messages import DeploymentMsg, JointState, TorqueCommand, encode
 from shared.mjcf import mjcf_string
 from shared.model import build_model
 from stacks import free_port
-from waiting import Collector, wait_for
+from waiting import Collector, Recorder, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 ROS = get_typestore(Stores.ROS2_HUMBLE)
@@ -76,7 +76,7 @@ def ros(tmp_path_factory):
     session = open_session(port=port)
     keys = robot_keys(ROBOT)
     rig = SimpleNamespace(proc=proc, session=session, keys=keys, log=err_path, sec=0,
-                          states=Collector(session, keys.state, lambda b: decode(b, JointState)),
+                          states=Recorder(session, keys.state, JointState),
                           efforts=Collector(session, "effort_controller/commands", effort_values))
     rig.deployments = session.declare_publisher(keys.deployment)
     try:

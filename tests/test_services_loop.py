@@ -74,7 +74,7 @@ def _diag_of(diags: Recorder, dep_id: str, mode: str | None = None, min_time: fl
 
 
 def _mean_error(diags: Recorder, dep_id: str, t_from: float, t_to: float) -> float:
-    errors = [d.error_norm for d in diags.snapshot() if d.deployment_id == dep_id and d.mode == "trajectory"
+    errors = [d.error_norm for d in diags.items if d.deployment_id == dep_id and d.mode == "trajectory"
               and t_from <= d.time <= t_to]
     assert len(errors) >= 5, f"only {len(errors)} diagnostics between t = {t_from} and {t_to}"
     return float(np.mean(errors))
@@ -94,8 +94,8 @@ def _offline_error(assembly: str, t_from: float, t_to: float) -> float:
 def _check_commands_echo_states(states: Recorder, commands: Recorder, dep_id: str, dof: int):
     """Lockstep: every command echoes the seq of a state of its deployment, and every state but the
     newest was answered (the plant advances only on the answer). 1 % slack for samples lost to us."""
-    state_seqs = {s.seq for s in states.snapshot() if s.deployment_id == dep_id}
-    mine = [c for c in commands.snapshot() if c.deployment_id == dep_id]
+    state_seqs = {s.seq for s in states.items if s.deployment_id == dep_id}
+    mine = [c for c in commands.items if c.deployment_id == dep_id]
     command_seqs = {c.seq for c in mine}
     assert len(command_seqs) > 50
     assert len(command_seqs - state_seqs) <= 0.01 * len(command_seqs), "commands answering no state"
@@ -140,7 +140,7 @@ def test_lockstep_tracking_then_redeploy_to_fewer_joints(stack, session):
     _diag_of(diags, "dep-1", "trajectory", min_time=resumed.time + 2.0)
     assert _mean_error(diags, "dep-1", resumed.time + 0.5, resumed.time + 2.0) < 0.01
     _check_commands_echo_states(states, commands, "dep-1", 4)
-    assert not [c for c in commands.snapshot() if c.deployment_id == "dep-1" and c.tau.size != 4]
+    assert not [c for c in commands.items if c.deployment_id == "dep-1" and c.tau.size != 4]
 
 
 def test_two_robots_share_one_bus_without_crosstalk(stack, session):
@@ -158,10 +158,10 @@ def test_two_robots_share_one_bus_without_crosstalk(stack, session):
     session.put(kb.deployment, encode(scenario_deployment("dep-b", "paper-5")))
     wait_for(lambda: diag_a.last(lambda d: d.deployment_id == "dep-a" and d.cycles > 300), "robot a running")
     wait_for(lambda: diag_b.last(lambda d: d.deployment_id == "dep-b" and d.cycles > 300), "robot b running")
-    assert {c.deployment_id for c in cmd_a.snapshot()} == {"dep-a"}
-    assert {c.tau.size for c in cmd_a.snapshot()} == {4}
-    assert {c.deployment_id for c in cmd_b.snapshot()} == {"dep-b"}
-    assert {c.tau.size for c in cmd_b.snapshot()} == {6}
+    assert {c.deployment_id for c in cmd_a.items} == {"dep-a"}
+    assert {c.tau.size for c in cmd_a.items} == {4}
+    assert {c.deployment_id for c in cmd_b.items} == {"dep-b"}
+    assert {c.tau.size for c in cmd_b.items} == {6}
     for d in (diag_a.last(), diag_b.last()):
         # no state of the other robot ever reached this controller
         assert "dof" not in d.dropped and "deployment" not in d.dropped, d.dropped
@@ -214,7 +214,7 @@ def test_streamed_reference_followed_and_out_of_limit_refused(stack, session):
     # the stream stopped: back to holding where it ended
     fallback = _diag_of(diags, "dep-s", "hold", min_time=followed.time)
     np.testing.assert_allclose(fallback.q_d, target, atol=1e-12)
-    assert any("stream_timeout" in d.flags for d in diags.snapshot())
+    assert any("stream_timeout" in d.flags for d in diags.items)
 
     beyond = target.copy()
     beyond[1] = limits.position_upper[1] + 0.1
@@ -266,9 +266,9 @@ def test_bus_survives_the_anchor_peer_dying_and_restarting(stack, port):
         stack.kill(plant)
         wait_for(lambda: not bus.wait_alive(sess, keys.alive("plant"), 0.1), "the plant's token to vanish")
         frozen = diags.last().cycles
-        n = len(diags.snapshot())
+        n = len(diags.items)
         # the controller still reaches us (its link to this session does not pass through the anchor)
-        wait_for(lambda: len(diags.snapshot()) > n + 10, "diagnostics without the anchor holder")
+        wait_for(lambda: len(diags.items) > n + 10, "diagnostics without the anchor holder")
         assert diags.last().cycles == frozen > before.cycles  # and no cycle ran without a plant
         # a new plant without --assembly gets the deployment by querying, then the loop resumes
         stack.plant(robot, "lockstep", name="plant-2")

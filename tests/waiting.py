@@ -26,59 +26,47 @@ def wait_for(condition: Callable[[], object], what: str = "the condition", timeo
         time.sleep(poll_s)
 
 
-RECORDERS: list["Recorder"] = []  # every Recorder made (a test module may check their errors after each test)
+class Collector:
+    """Every sample on ``key``, converted by ``convert(bytes)``, with its arrival time (perf_counter),
+    in arrival order; a sample ``convert`` refuses (InputError) is kept in ``errors`` instead."""
 
-
-class Recorder:
-    """Every message of class ``cls`` on a key, decoded, with its arrival time (perf_counter), in
-    arrival order; what does not decode is kept in ``errors``."""
-
-    def __init__(self, session: zenoh.Session, key: str, cls):
+    def __init__(self, session: zenoh.Session, key: str, convert: Callable[[bytes], object]):
         self.errors: list[str] = []
-        self._cls, self._lock, self._items = cls, threading.Lock(), []
-        self.sub = session.declare_subscriber(key, self._on)
-        RECORDERS.append(self)
+        self._convert, self._lock, self._timed = convert, threading.Lock(), []
+        self.sub = session.declare_subscriber(key, self._received)
 
-    def _on(self, sample: zenoh.Sample) -> None:
+    def _received(self, sample: zenoh.Sample) -> None:
         t = time.perf_counter()
         try:
-            msg = decode(sample.payload.to_bytes(), self._cls)
+            item = self._convert(sample.payload.to_bytes())
         except InputError as e:
             self.errors.append(str(e))
             return
         with self._lock:
-            self._items.append((t, msg))
+            self._timed.append((t, item))
 
     def timed(self) -> list:
-        """(arrival time, message) pairs."""
+        """(arrival time, item) pairs."""
         with self._lock:
-            return list(self._items)
-
-    def snapshot(self) -> list:
-        return [msg for _, msg in self.timed()]
-
-    def last(self, predicate=lambda m: True):
-        return next((m for m in reversed(self.snapshot()) if predicate(m)), None)
-
-
-class Collector:
-    """Every sample on ``key``, converted by ``convert(bytes)``, in arrival order."""
-
-    def __init__(self, session: zenoh.Session, key: str, convert: Callable[[bytes], object]):
-        self._lock = threading.Lock()
-        self._items: list = []
-        self._convert = convert
-        self._sub = session.declare_subscriber(key, self._received)
-
-    def _received(self, sample: zenoh.Sample) -> None:
-        item = self._convert(sample.payload.to_bytes())
-        with self._lock:
-            self._items.append(item)
+            return list(self._timed)
 
     @property
     def items(self) -> list:
-        with self._lock:
-            return list(self._items)
+        return [item for _, item in self.timed()]
+
+    def last(self, predicate=lambda m: True):
+        return next((m for m in reversed(self.items) if predicate(m)), None)
 
     def close(self) -> None:
-        self._sub.undeclare()
+        self.sub.undeclare()
+
+
+RECORDERS: list["Recorder"] = []  # every Recorder made (a test module may check their errors after each test)
+
+
+class Recorder(Collector):
+    """Every message of class ``cls`` on a key, decoded (see Collector)."""
+
+    def __init__(self, session: zenoh.Session, key: str, cls):
+        super().__init__(session, key, lambda data: decode(data, cls))
+        RECORDERS.append(self)
