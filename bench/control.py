@@ -15,7 +15,8 @@ import numpy as np
 import pinocchio as pin
 
 from shared.assembly import load_assembly
-from shared.library import ModelErrorSpec, load_library, perturbed_library
+from shared.library import ModelErrorSpec, perturbed_library
+from shared.library_loader import load_library
 from shared.bounds import make_bound
 from shared.control import ControlSettings, Reference, make_controller, make_deployment
 from shared.dynamics import pinocchio_model

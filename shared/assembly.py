@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
-from .library import check_pose
+from .validation import check_pose
 
 ASSEMBLIES_ROOT = Path(__file__).resolve().parents[1] / "deploy" / "assemblies"
 _KEYS = {"name", "library", "modules", "base_pose", "gravity", "description"}

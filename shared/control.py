@@ -24,9 +24,10 @@ from .bounds import BOUND_METHODS, make_bound
 from .dynamics import mass_matrix, pinocchio_model
 from .errors import InputError
 from .gains import Gains, automatic_gains, sample_configurations
-from .library import FRICTION_MODELS, ViscousCoulomb, _check_keys, _nonneg, _number
+from .library import FRICTION_MODELS, ViscousCoulomb
 from .model import RobotModel
 from .tuner import KappaTuner, check_band
+from .validation import check_keys, nonneg, number
 
 __all__ = ["ControlSettings", "Gains", "Deployment", "ClassicalConstants", "Reference", "Diagnostics",
            "StepResult", "Controller", "RobustController", "IdPidController", "ClassicalController",
@@ -77,9 +78,6 @@ class ControlSettings:
     q_scale: float | None = None
     friction_smoothing: float = 0.1  # rad/s: n0 uses tanh(qd / this) for Coulomb's sign(qd)
     classical_boundary_layer: float = 0.01  # epsilon of the classical controller, units of z
-    # N m/s, per-joint torque-rate limit of the commands where a module has no limits.torque_rate
-    # (the Franka Control Interface's 1000 N m/s)
-    torque_rate_limit: float = 1000.0
     watchdog_periods: int = 20  # the controller faults after this many control periods without a valid state
 
     def __post_init__(self):
@@ -91,14 +89,14 @@ class ControlSettings:
         if not isinstance(self.integral, bool):
             raise InputError(f"{w}.integral", f"must be true or false, got {self.integral!r}")
         for name in ("sigma_u_min", "sigma_u_max", "sigma_qd", "friction_smoothing", "classical_boundary_layer",
-                     "tuner_lambda", "torque_rate_limit"):
+                     "tuner_lambda"):
             pos(name)
         if self.integral_limit is not None:
             pos("integral_limit")
         if self.sigma_u_min >= self.sigma_u_max:
             raise InputError(f"{w}.sigma_u_min", f"must be below sigma_u_max ({self.sigma_u_max}), "
                                                  f"got {self.sigma_u_min}")
-        if _number(self.eta, f"{w}.eta") < 1.0:
+        if number(self.eta, f"{w}.eta") < 1.0:
             raise InputError(f"{w}.eta", f"must be at least 1, got {self.eta}")
         for name, low, high in (("mc_samples", 1, 10 ** 6), ("seed", 0, 2 ** 63 - 1), ("tuner_window", 8, 2 ** 16),
                                 ("watchdog_periods", 1, 10 ** 6)):
@@ -121,9 +119,9 @@ class ControlSettings:
         d = self.disturbance_bound
         if isinstance(d, (list, tuple)):
             object.__setattr__(self, "disturbance_bound",
-                               tuple(_nonneg(x, f"{w}.disturbance_bound[{k}]") for k, x in enumerate(d)))
+                               tuple(nonneg(x, f"{w}.disturbance_bound[{k}]") for k, x in enumerate(d)))
         else:
-            _nonneg(d, f"{w}.disturbance_bound")
+            nonneg(d, f"{w}.disturbance_bound")
         qw = self.q_weight
         if not isinstance(qw, (list, tuple)) or len(qw) != 3:
             raise InputError(f"{w}.q_weight", f"must be 3 positive weights on (omega^2 int e, omega e, de), "
@@ -132,7 +130,7 @@ class ControlSettings:
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "control") -> "ControlSettings":
-        _check_keys(d, {f.name for f in fields(cls)}, where)
+        check_keys(d, {f.name for f in fields(cls)}, where)
         try:
             return cls(**d)
         except InputError as e:
@@ -147,7 +145,7 @@ class ControlSettings:
 
 
 def _positive(v, where: str) -> float:
-    if _number(v, where) <= 0:
+    if number(v, where) <= 0:
         raise InputError(where, f"must be positive, got {v!r}")
     return float(v)
 
@@ -186,21 +184,22 @@ class Diagnostics(NamedTuple):
     psd_max: float | None  # max_j PSD_m of the last tuner batch, None before the first
     error_norm: float  # ||q_d - q||
     bound_method: str
-    flags: tuple[str, ...]  # "nonfinite_input", "saturated", "kappa_floor", "tuner_paused"
+    flags: tuple[str, ...]  # "nonfinite_input", "saturated", "rate_limited", "kappa_floor", "tuner_paused"
 
 
 class StepResult(NamedTuple):
-    tau: np.ndarray  # (n,) commanded torque, finite and within the torque limits
-    tau_robust: np.ndarray  # (n,) the robust term u_r before saturation
+    tau: np.ndarray  # (n,) commanded torque, finite, within the torque limits and the torque rate
+    tau_robust: np.ndarray  # (n,) the robust torque applied: u_r less what saturation and the rate limit cut
     diagnostics: Diagnostics
 
 
 # ---------------------------------------------------------------------------------------------
 # Deployment
 # ---------------------------------------------------------------------------------------------
-def make_deployment(model: RobotModel, settings: ControlSettings | None = None,
-                    deployment_id: str = "") -> Deployment:
-    """Gains by Monte Carlo (Sec. III.B), the bound evaluator, and the classical constants if needed."""
+def make_deployment(model: RobotModel, settings: ControlSettings | None = None, deployment_id: str = "", *,
+                    gains: Gains | None = None, classical: ClassicalConstants | None = None) -> Deployment:
+    """Gains by Monte Carlo (Sec. III.B), the bound evaluator, and the classical constants if needed;
+    ``gains`` and ``classical`` given: that design (made once elsewhere, ``shared.deployment``)."""
     settings = ControlSettings() if settings is None else settings
     n = model.dof
     if not np.all(np.isfinite(model.limits.torque)) or np.any(model.limits.torque <= 0):
@@ -209,7 +208,7 @@ def make_deployment(model: RobotModel, settings: ControlSettings | None = None,
     if isinstance(d, tuple) and len(d) != n:
         raise InputError("control.disturbance_bound", f"needs 1 or {n} values (one per joint), got {len(d)}")
     disturbance = np.broadcast_to(np.asarray(d, dtype=float), (n,)).copy()
-    gains = automatic_gains(model, rate_hz=settings.rate_hz, sigma_u_min=settings.sigma_u_min,
+    gains = gains or automatic_gains(model, rate_hz=settings.rate_hz, sigma_u_min=settings.sigma_u_min,
                             sigma_u_max=settings.sigma_u_max, sigma_qd=settings.sigma_qd, eta=settings.eta,
                             samples=settings.mc_samples, seed=settings.seed, kappa_init=settings.kappa_init,
                             integral=settings.integral, q_weight=settings.q_weight, q_scale=settings.q_scale,
@@ -217,8 +216,10 @@ def make_deployment(model: RobotModel, settings: ControlSettings | None = None,
     friction = NominalFriction.of(model, settings.friction_smoothing)
     bound = None if settings.controller == "id_pid" else make_bound(
         model, method=settings.bound_method, disturbance=disturbance)
-    classical = (classical_constants(model, gains, settings, bound, friction)
-                 if settings.controller == "classical" else None)
+    if settings.controller != "classical":
+        classical = None
+    elif classical is None:
+        classical = classical_constants(model, gains, settings, bound, friction)
     return Deployment(str(deployment_id), model, settings, gains, disturbance, friction, bound, classical)
 
 
@@ -335,8 +336,12 @@ class NominalFriction:
 # Controllers
 # ---------------------------------------------------------------------------------------------
 class Controller:
-    """The inverse-dynamics PID law (eqs. 6, 7) with anti-windup, saturation and a safe fallback.
-    Subclasses add their robust term through ``_robust``. Per-cycle arrays are preallocated."""
+    """The inverse-dynamics PID law (eqs. 6, 7) with anti-windup, saturation, the torque-rate limit
+    (each command within ``limits.torque_rate`` x period of the previous one) and a safe fallback.
+    Subclasses add their robust term through ``_robust``; the tuner sees the robust torque that is
+    actually applied. Per-cycle arrays are preallocated."""
+
+    robust_term = False  # whether _robust adds a term (the cuts of saturation and rate are taken off it)
 
     def __init__(self, deployment: Deployment):
         self.deployment = deployment
@@ -354,6 +359,9 @@ class Controller:
         self._limit = gains.integral_limit
         self._limit_neg = -gains.integral_limit
         self._tau_max = model.limits.torque.astype(float)
+        self.max_step = model.limits.torque_rate * self._dt  # (n,) N m per command; inf: no rate limit
+        self._applied = np.zeros(n)  # the last command (the rate limit's start)
+        self._lo, self._hi = np.empty(n), np.empty(n)
         self._bound_method = settings.bound_method if deployment.bound is not None else ""
         self._inputs = np.empty((5, n))  # q, qd, q_d, qd_d, qdd_d
         self._xi = np.zeros((3, n))  # (int e candidate, e, de), eq. 15
@@ -363,9 +371,34 @@ class Controller:
         self.reset()
 
     def reset(self) -> None:
-        """Zero the integral of e (and re-initialise the tuner). The last valid q is kept for the safe
-        command."""
+        """Zero the integral of e (and re-initialise the tuner). The last valid q and the last
+        command (the rate limit's start) are kept."""
         self._integral[:] = 0.0
+
+    @property
+    def applied(self) -> np.ndarray:
+        """A copy of the last command."""
+        return self._applied.copy()
+
+    def start_from(self, tau) -> None:
+        """The rate limit starts from ``tau`` (the command the plant applies now: bumpless switch)."""
+        self._applied[:] = tau
+
+    def _rate_limit(self, tau: np.ndarray, flags: list) -> np.ndarray:
+        """(in place) ``tau`` within max_step of the last command, then within the torque limits
+        (which win); the cut per joint (N m) is returned in a scratch array."""
+        # eq. 4: the input u a plant really applies, bounded in value and in rate
+        lo, hi = self._lo, self._hi
+        np.subtract(self._applied, self.max_step, out=lo)
+        np.add(self._applied, self.max_step, out=hi)
+        np.subtract(tau, np.clip(tau, lo, hi, out=hi), out=lo)  # lo: the cut
+        if lo.any():
+            flags.append("rate_limited")
+            tau -= lo
+            np.minimum(tau, self._tau_max, out=tau)
+            np.maximum(tau, -self._tau_max, out=tau)
+        self._applied[:] = tau
+        return lo
 
     @property
     def integral(self) -> np.ndarray:
@@ -407,15 +440,25 @@ class Controller:
         tau += u_r
         np.abs(tau, out=tmp)
         tmp -= self._tau_max
+        held = None  # joints whose command was cut: no integration there (anti-windup)
         if not tmp.max() <= 0.0:  # saturated, or not finite
             if not np.isfinite(tau).all():
                 return self._safe(x)
             np.minimum(tau, self._tau_max, out=tau)
             np.maximum(tau, -self._tau_max, out=tau)
             flags.append("saturated")
-            np.copyto(self._integral, xi[0], where=tmp <= 0.0)  # no integration while saturated
-        else:
+            held = tmp > 0.0
+            if self.robust_term:  # what saturation cut is not applied
+                u_r -= tmp.clip(0.0, None, out=tmp) * np.sign(tau)
+        cut = self._rate_limit(tau, flags)
+        if flags and flags[-1] == "rate_limited":
+            if self.robust_term:
+                u_r -= cut
+            held = cut != 0.0 if held is None else held | (cut != 0.0)
+        if held is None:
             self._integral[:] = xi[0]
+        else:
+            np.copyto(self._integral, xi[0], where=~held)
         self._last_q[:] = q
         self._has_last_q = True
         psd = self._after(u_r, rho_norm, x[3], flags)
@@ -445,9 +488,11 @@ class Controller:
                 tau -= self._kd * np.diag(pin.crba(self._pm, self._data, q_safe)) * qd
             np.clip(tau, -self._tau_max, self._tau_max, out=tau)
             tau[~np.isfinite(tau)] = 0.0
+        flags = ["nonfinite_input"]
+        self._rate_limit(tau, flags)
         kappa = self._kappa_c()
         return StepResult(tau, np.zeros(self.n), Diagnostics(kappa, kappa, 0.0, self._last_psd(), 0.0,
-                                                             self._bound_method, ("nonfinite_input",)))
+                                                             self._bound_method, tuple(flags)))
 
     def _kappa_c(self) -> float:
         return 0.0
@@ -462,6 +507,8 @@ class IdPidController(Controller):
 
 class RobustController(Controller):
     """The proposed controller: u_r = kappa_eff z, z_i = M0_ii(q) (P_unit[-1] . xi_i) (eqs. 15-16, 26-27)."""
+
+    robust_term = True
 
     def __init__(self, deployment: Deployment):
         s, g = deployment.settings, deployment.gains
@@ -510,6 +557,8 @@ class RobustController(Controller):
 class ClassicalController(Controller):
     """Unit-vector robust ID control: y += w = rho_c z / max(||z||, epsilon), z = B^T P_unit xi,
     i.e. u_r = M0(q) w."""
+
+    robust_term = True
 
     def _robust(self, q, qd, y, xi, residual, flags):
         # Siciliano et al. 2010 eq. 8.5.3 (Bascetta & Rocco 2010): w = rho_c z / ||z|| (z / epsilon inside)

@@ -3,11 +3,11 @@ uncertainty bounds our side file adds (the Timor format has none).
 
 A module is an immutable value: bodies (mass, centre of mass, inertia about the CoM, connectors)
 and joints (poses, limits, gear ratio, motor inertia, a pluggable friction model). Every uncertain
-scalar carries its nominal value and an enclosing interval.
+scalar carries its nominal value and an enclosing interval. Reading a library folder (and its
+format dispatch, URDF included) is shared.library_loader's.
 """
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from dataclasses import dataclass, field, replace
@@ -19,6 +19,7 @@ import numpy as np
 from . import intervals as ia
 from .errors import InputError
 from .intervals import Interval
+from .validation import check_inertia, check_keys, check_pose, nonneg, number
 
 LIBRARIES_ROOT = Path(__file__).resolve().parents[1] / "deploy" / "libraries"
 DEFAULT_GRAVITY = (0.0, 0.0, -9.81)
@@ -149,12 +150,12 @@ class ModuleLibrary:
         try:
             return self.modules[module_id]
         except KeyError:
-            known = ", ".join(sorted(self.modules, key=_natural))
+            known = ", ".join(sorted(self.modules, key=natural_key))
             raise InputError(where, f"unknown module ID {module_id!r} in library "
                                     f"{self.name!r}; known IDs: {known}") from None
 
 
-def _natural(s: str):
+def natural_key(s: str):
     return (0, int(s), "") if s.isdigit() else (1, 0, s)
 
 
@@ -176,17 +177,17 @@ class UncertaintySpec:
 
     @classmethod
     def from_dict(cls, data: dict, where: str = "uncertainty") -> "UncertaintySpec":
-        _check_keys(data, {"relative", "com_floor_m", "modules", "description"}, where)
+        check_keys(data, {"relative", "com_floor_m", "modules", "description"}, where)
         rel = _relative(data.get("relative", {}), f"{where}.relative")
-        floor = _nonneg(data.get("com_floor_m", 0.0), f"{where}.com_floor_m")
+        floor = nonneg(data.get("com_floor_m", 0.0), f"{where}.com_floor_m")
         mods = {}
         for mid, ov in data.get("modules", {}).items():
             w = f"{where}.modules[{mid!r}]"
             if not isinstance(ov, dict):
                 raise InputError(w, "must be an object")
-            _check_keys(ov, {"relative", "com_floor_m", "absolute"}, w)
+            check_keys(ov, {"relative", "com_floor_m", "absolute"}, w)
             entry = {"relative": {**rel, **_relative(ov.get("relative", {}), f"{w}.relative", partial=True)},
-                     "com_floor_m": _nonneg(ov.get("com_floor_m", floor), f"{w}.com_floor_m"),
+                     "com_floor_m": nonneg(ov.get("com_floor_m", floor), f"{w}.com_floor_m"),
                      "absolute": ov.get("absolute", {})}
             if not isinstance(entry["absolute"], dict):
                 raise InputError(f"{w}.absolute", "must be an object")
@@ -198,75 +199,12 @@ class UncertaintySpec:
                                             "absolute": {}})
 
 
-def _check_keys(data, allowed, where):
-    if not isinstance(data, dict):
-        raise InputError(where, "must be an object")
-    extra = set(data) - set(allowed)
-    if extra:
-        raise InputError(where, f"unknown field(s) {sorted(extra)}; allowed: {sorted(allowed)}")
-
-
-def _nonneg(v, where):
-    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
-        raise InputError(where, f"must be a finite non-negative number, got {v!r}")
-    return float(v)
-
-
 def _relative(d, where, partial=False):
-    _check_keys(d, set(PARAMETER_CLASSES), where)
+    check_keys(d, set(PARAMETER_CLASSES), where)
     out = {} if partial else {c: 0.0 for c in PARAMETER_CLASSES}
     for k, v in d.items():
-        out[k] = _nonneg(v, f"{where}.{k}")
+        out[k] = nonneg(v, f"{where}.{k}")
     return out
-
-
-# ---------------------------------------------------------------------------------------------
-# Validation helpers
-# ---------------------------------------------------------------------------------------------
-def check_pose(pose, where: str) -> np.ndarray:
-    """A 4x4 homogeneous transform with a proper rotation."""
-    try:
-        T = np.asarray(pose, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(where, "pose must be a 4x4 matrix of numbers") from None
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InputError(where, f"pose must be a finite 4x4 matrix, got shape {T.shape}")
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
-        raise InputError(where, "pose last row must be [0, 0, 0, 1]")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise InputError(where, "pose is not a rotation (rotation block not orthonormal with det +1)")
-    return T
-
-
-def _number(v, where, nonneg=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise InputError(where, f"must be a finite number, got {v!r}")
-    if nonneg and v < 0:
-        raise InputError(where, f"must not be negative, got {v!r}")
-    return float(v)
-
-
-def check_inertia(inertia: np.ndarray, where: str, triangle: str = "error") -> None:
-    """Physical consistency at the nominal value: symmetric, PSD, triangle inequalities.
-
-    ``triangle="warn"`` only warns on a triangle-inequality violation: the shipped IMPROV data has
-    one such body (module '7'), and what must be physical is the merged link, checked strictly."""
-    I = np.asarray(inertia, dtype=float)
-    scale = max(float(np.abs(I).max()), 1e-12)
-    if not np.allclose(I, I.T, atol=1e-9 * scale + 1e-15):
-        raise InputError(where, "inertia tensor is not symmetric")
-    ev = np.linalg.eigvalsh(I)
-    tol = 1e-9 * scale
-    if ev[0] < -tol:
-        raise InputError(where, f"inertia not physically consistent: negative principal moment {ev[0]:.6g}")
-    a, b, c = ev
-    if a + b < c - tol:
-        msg = (f"inertia not physically consistent: principal moments {a:.6g}, {b:.6g}, {c:.6g} "
-               "violate the triangle inequality")
-        if triangle != "warn":
-            raise InputError(where, msg)
-        warnings.warn(f"{where}: {msg}; accepted if the merged link is consistent", stacklevel=2)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -280,7 +218,7 @@ def _absolute(absolute: dict, key: str, nominal: float, where: str, default: Int
     w = f"{where}.absolute[{key!r}]"
     if not (isinstance(v, (list, tuple)) and len(v) == 2):
         raise InputError(w, "must be [lower, upper]")
-    lo, hi = _number(v[0], w), _number(v[1], w)
+    lo, hi = number(v[0], w), number(v[1], w)
     if lo > hi:
         raise InputError(w, f"lower bound {lo} above upper bound {hi}")
     if not lo <= nominal <= hi:
@@ -397,21 +335,21 @@ def parse_timor_module(data: dict) -> Module:
             raise InputError(f"{w}.type", f"only revolute joints are supported, got {j.get('type')!r}")
         lim = j.get("limits", {})
         lw = f"{w}.limits"
-        lower = _number(lim.get("positionLower", -math.pi), f"{lw}.positionLower")
-        upper = _number(lim.get("positionUpper", math.pi), f"{lw}.positionUpper")
+        lower = number(lim.get("positionLower", -math.pi), f"{lw}.positionLower")
+        upper = number(lim.get("positionUpper", math.pi), f"{lw}.positionUpper")
         if lower > upper:
             raise InputError(f"{lw}", f"positionLower {lower} above positionUpper {upper}")
         accel = lim.get("acceleration")
-        limits = JointLimits(lower, upper, _number(lim.get("velocity"), f"{lw}.velocity", True),
-                             math.inf if accel is None else _number(accel, f"{lw}.acceleration", True),
-                             _number(lim.get("peakTorque"), f"{lw}.peakTorque", True))
-        friction = np.array([_number(j.get("frictionViscous", 0.0), f"{w}.frictionViscous", True),
-                             _number(j.get("frictionCoulomb", 0.0), f"{w}.frictionCoulomb", True)])
+        limits = JointLimits(lower, upper, number(lim.get("velocity"), f"{lw}.velocity", True),
+                             math.inf if accel is None else number(accel, f"{lw}.acceleration", True),
+                             number(lim.get("peakTorque"), f"{lw}.peakTorque", True))
+        friction = np.array([number(j.get("frictionViscous", 0.0), f"{w}.frictionViscous", True),
+                             number(j.get("frictionCoulomb", 0.0), f"{w}.frictionCoulomb", True)])
         joints.append(Joint(
             str(j.get("ID")), str(j.get("parent")), str(j.get("child")),
             check_pose(j.get("poseParent"), f"{w}.poseParent"), check_pose(j.get("poseChild"), f"{w}.poseChild"),
-            limits, _number(j.get("gearRatio", 1.0), f"{w}.gearRatio", True),
-            Uncertain.exact(_number(j.get("motorInertia", 0.0), f"{w}.motorInertia", True)),
+            limits, number(j.get("gearRatio", 1.0), f"{w}.gearRatio", True),
+            Uncertain.exact(number(j.get("motorInertia", 0.0), f"{w}.motorInertia", True)),
             ViscousCoulomb.kind, Uncertain.exact(friction)))
     body_ids = {b.id for b in bodies}
     for j in joints:
@@ -450,7 +388,7 @@ def dh_modified(a: float, d: float, alpha: float) -> np.ndarray:
     return rot_x(alpha) @ translation(x=a) @ translation(z=d)
 
 
-_PROXIMAL = rot_x(math.pi)  # a female connector faces -z of its body
+PROXIMAL = rot_x(math.pi)  # a female connector faces -z of its body
 
 
 def parse_dh(data: dict, name: str) -> list[Module]:
@@ -470,7 +408,7 @@ def parse_dh(data: dict, name: str) -> list[Module]:
                     tuple(connectors))
 
     mods = [Module(f"{name}_base", f"{name} base", (massless(f"{name}_base", [
-        Connector("base", _PROXIMAL, "f", "base", ()), Connector("base_out", np.eye(4), "m", conn, ())]),), ())]
+        Connector("base", PROXIMAL, "f", "base", ()), Connector("base_out", np.eye(4), "m", conn, ())]),), ())]
     for i in range(n):
         row, link, fr = dh[i], links[i], fric[i]
         w = f"{where} link {i + 1}"
@@ -478,9 +416,9 @@ def parse_dh(data: dict, name: str) -> list[Module]:
         inertia = np.array([[I["Ixx"], I["Ixy"], I["Ixz"]], [I["Ixy"], I["Iyy"], I["Iyz"]],
                             [I["Ixz"], I["Iyz"], I["Izz"]]], dtype=float)
         check_inertia(inertia, f"{w}.inertia")
-        mass = _number(link["mass"], f"{w}.mass", True)
+        mass = number(link["mass"], f"{w}.mass", True)
         jid = f"{name}_joint{i + 1}"
-        prox = massless(f"{jid}_in", [Connector(f"{jid}_proximal", _PROXIMAL, "f", conn, ())])
+        prox = massless(f"{jid}_in", [Connector(f"{jid}_proximal", PROXIMAL, "f", conn, ())])
         body = Body(f"{name}_link{i + 1}", Uncertain.exact(mass), Uncertain.exact(np.asarray(link["com"], float)),
                     Uncertain.exact(inertia), (Connector(f"{jid}_distal", np.eye(4), "m", conn, ()),))
         limits = JointLimits(float(lim["q_min"][i]), float(lim["q_max"][i]), float(lim["dq_max"][i]),
@@ -494,71 +432,21 @@ def parse_dh(data: dict, name: str) -> list[Module]:
         mods.append(Module(jid, f"{name} joint {i + 1}", (prox, body), (joint,)))
     flange = dh[n] if len(dh) > n else {"a": 0.0, "d": 0.0, "alpha": 0.0}
     mods.append(Module(f"{name}_flange", f"{name} flange", (massless(f"{name}_flange", [
-        Connector(f"{name}_flange_proximal", _PROXIMAL, "f", conn, ()),
+        Connector(f"{name}_flange_proximal", PROXIMAL, "f", conn, ()),
         Connector(f"{name}_flange_eef", dh_modified(float(flange["a"]), float(flange["d"]), float(flange["alpha"])),
                   "m", "eef", ())]),), ()))
     return mods
 
 
 # ---------------------------------------------------------------------------------------------
-# Loading
+# Locating a library (shared.library_loader reads it) and making one from its modules
 # ---------------------------------------------------------------------------------------------
-def _read_json(path: Path, where: str):
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(where, f"file not found: {path}") from None
-    except json.JSONDecodeError as e:
-        raise InputError(where, f"{path.name} is not valid JSON: {e}") from None
-
-
 def resolve_library(ref: str, relative_to: Path | None = None) -> Path:
     """A library is named (a folder under deploy/libraries) or given as a path (folder or .json)."""
     p = Path(ref)
     if p.is_absolute() or "/" in ref or ref.endswith(".json"):
         return p if p.is_absolute() or relative_to is None else (relative_to / p)
     return LIBRARIES_ROOT / ref
-
-
-def load_library(ref: str | Path, relative_to: Path | None = None) -> ModuleLibrary:
-    """Load a library folder (``library.json`` descriptor) or a bare Timor ``modules.json``."""
-    path = resolve_library(str(ref), relative_to)
-    where = f"library {str(ref)!r}"
-    if path.is_dir():
-        desc = _read_json(path / "library.json", where)
-        _check_keys(desc, {"name", "format", "file", "uncertainty", "gravity", "description", "licence"}, where)
-        data_path = path / desc.get("file", "modules.json")
-        fmt = desc.get("format", "timor")
-        unc_path = path / desc["uncertainty"] if "uncertainty" in desc else None
-        name = desc.get("name", path.name)
-        gravity = desc.get("gravity")
-    else:
-        data_path, fmt, name, gravity = path, "timor", path.stem, None
-        unc_path = path.parent / "uncertainty.json"
-        unc_path = unc_path if unc_path.exists() else None
-    if fmt == "timor":
-        modules = parse_timor(_read_json(data_path, where), where)
-    elif fmt == "dh":
-        data = _read_json(data_path, where)
-        modules = parse_dh(data, name)
-        if gravity is None and "gravity" in data:
-            gravity = [0.0, 0.0, -float(data["gravity"])]
-    elif fmt == "urdf":
-        from .urdf_library import parse_urdf  # urdf_library builds on this module
-        try:
-            text = data_path.read_text()
-        except OSError as e:
-            raise InputError(where, f"cannot read {data_path}: {e.strerror}") from None
-        modules, urdf_gravity = parse_urdf(text, name)
-        gravity = gravity if gravity is not None else urdf_gravity
-    else:
-        raise InputError(f"{where}.format", f"unknown library format {fmt!r}; known: 'timor', 'dh', 'urdf'")
-    if unc_path is None:
-        warnings.warn(f"{where}: no uncertainty side file, all parameters taken as exact", stacklevel=2)
-        spec = UncertaintySpec()
-    else:
-        spec = UncertaintySpec.from_dict(_read_json(unc_path, where), f"{where} {unc_path.name}")
-    return make_library(name, modules, spec, gravity)
 
 
 def make_library(name: str, modules: list[Module], spec: UncertaintySpec, gravity=None) -> ModuleLibrary:
@@ -597,11 +485,11 @@ class ModelErrorSpec:
 
     @classmethod
     def from_dict(cls, d: dict, where="model_error") -> "ModelErrorSpec":
-        _check_keys(d, set(PARAMETER_CLASSES) | {"mode"}, where)
+        check_keys(d, set(PARAMETER_CLASSES) | {"mode"}, where)
         mode = d.get("mode", "fixed")
         if mode not in ("fixed", "uniform"):
             raise InputError(f"{where}.mode", f"must be 'fixed' or 'uniform', got {mode!r}")
-        return cls(**{k: _number(d[k], f"{where}.{k}") for k in PARAMETER_CLASSES if k in d}, mode=mode)
+        return cls(**{k: number(d[k], f"{where}.{k}") for k in PARAMETER_CLASSES if k in d}, mode=mode)
 
 
 def perturbed(module: Module, spec: ModelErrorSpec, rng: np.random.Generator) -> Module:

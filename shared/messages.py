@@ -85,6 +85,7 @@ class Diagnostics:
     dof: int  # 0 while idle (no deployment)
     q: list[float]  # measured, last cycle ([] while idle)
     q_d: list[float]  # desired, last cycle
+    rate_limited: int = 0  # cycles whose command the torque-rate limit changed (optional on the wire)
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,7 @@ class DeploymentMsg:
     plant: dict = field(default_factory=dict)  # PlantSpec fields, {} for the plant's defaults
     created: float = 0.0
     uncertainty: dict | None = None  # an uncertainty side file replacing the library's (optional on the wire)
+    design: dict | None = None  # the controller design made once by the publisher (shared.deployment; optional)
 
 
 class _Bad(Exception):
@@ -284,11 +286,13 @@ _SPECS = {
         ("time", _float), ("deployment_id", _str), ("mode", _str), ("kappa_c", _float), ("kappa_eff", _float),
         ("rho_norm", _float), ("psd_max", _optional(_float)), ("error_norm", _float), ("loop_us_p50", _float),
         ("loop_us_p99", _float), ("missed_deadlines", _count), ("cycles", _count), ("dropped", _counts),
-        ("flags", _strings), ("dof", _joint_count), ("q", _joint_values), ("q_d", _joint_values)), ("q", "q_d"),
+        ("flags", _strings), ("dof", _joint_count), ("q", _joint_values), ("q_d", _joint_values),
+        ("rate_limited", _defaulted(_count, 0))), ("q", "q_d"),
         check=_check_diagnostics),
     ResumeRequest: _Spec("resume_request", (("reason", _defaulted(_str, "")),), ()),
     DeploymentMsg: _Spec("deployment", (("id", _str), ("assembly", _map), ("settings", _map), ("plant", _map),
-                                        ("created", _float), ("uncertainty", _defaulted(_optional(_map), None))),
+                                        ("created", _float), ("uncertainty", _defaulted(_optional(_map), None)),
+                                        ("design", _defaulted(_optional(_map), None))),
                          (), MAX_DEPLOYMENT_BYTES, _check_deployment),
 }
 

@@ -8,8 +8,9 @@ from xml.sax.saxutils import quoteattr
 import mujoco
 import numpy as np
 
+from .inertia import INERTIA_ORDER
 from .library import GazSigmoid, ViscousCoulomb
-from .model import INERTIA_ORDER, RobotModel
+from .model import RobotModel
 
 PAYLOAD_RADIUS_M = 0.03  # the payload is a solid sphere of this radius
 # MuJoCo rejects moving bodies without mass and inertia: a massless link gets this placeholder

@@ -14,11 +14,10 @@ from . import intervals as ia
 from .assembly import Assembly
 from .errors import InputError
 from .intervals import Interval
-from .library import (_PROXIMAL, FRICTION_MODELS, Body, Connector, Module, ModuleLibrary, Uncertain, check_inertia,
-                      load_library, with_uncertainty)
-
-# Pinocchio's toDynamicParameters order: m, m·c (3), I about the frame origin (xx, xy, yy, xz, yz, zz)
-INERTIA_ORDER = ((0, 0), (0, 1), (1, 1), (0, 2), (1, 2), (2, 2))
+from .inertia import INERTIA_ORDER, standard_parameters
+from .library import FRICTION_MODELS, PROXIMAL, Body, Connector, Module, ModuleLibrary, Uncertain, with_uncertainty
+from .library_loader import load_library
+from .validation import check_inertia
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,14 +80,6 @@ def _rotation_map(R: np.ndarray) -> np.ndarray:
 
 def _vec6(I: np.ndarray) -> np.ndarray:
     return np.stack([I[..., i, j] for i, j in INERTIA_ORDER], axis=-1)
-
-
-def standard_parameters(T: np.ndarray, mass: float, com: np.ndarray, inertia_com: np.ndarray) -> np.ndarray:
-    """The 10 standard parameters of a body placed at ``T`` in the link frame (point version)."""
-    R, p = T[:3, :3], T[:3, 3]
-    c = R @ com + p
-    I = R @ inertia_com @ R.T + mass * (np.dot(c, c) * np.eye(3) - np.outer(c, c))
-    return np.concatenate([[mass], mass * c, [I[i, j] for i, j in INERTIA_ORDER]])
 
 
 def _shifted_inertia_box(m: Interval, c: Interval) -> Interval:
@@ -246,7 +237,7 @@ def build_model(assembly: Assembly, library: ModuleLibrary | None = None) -> Rob
     total_mass = 0.0
     placed = connect_modules(assembly, library)
     for pm in placed:
-        T_body = T_conn @ _PROXIMAL @ np.linalg.inv(pm.entry.pose)
+        T_body = T_conn @ PROXIMAL @ np.linalg.inv(pm.entry.pose)
         for item in pm.chain:
             if isinstance(item, Body):
                 total_mass += float(item.mass.nominal)

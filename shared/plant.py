@@ -6,91 +6,19 @@ and held constant (zero-order hold) over the ``substeps`` physics steps of one c
 """
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import replace
 
 import mujoco
 import numpy as np
 
 from .assembly import Assembly
 from .errors import InputError
-from .library import (GazSigmoid, ModelErrorSpec, ModuleLibrary, _check_keys, _nonneg, _number, load_library,
-                      perturbed_library)
+from .library import GazSigmoid, ModuleLibrary, perturbed_library
+from .library_loader import load_library
 from .mjcf import mjcf_string
 from .model import RobotModel, build_model, friction_torque
+from .plant_spec import PlantSpec
 from .trajectory import rest_configuration
-
-
-@dataclass(frozen=True)
-class PlantSpec:
-    """How the simulated robot differs from the controller's model, and how it is sampled."""
-
-    rate_hz: float = 500.0  # control rate; torque held between control steps (zero-order hold)
-    substeps: int = 4  # physics steps per control period
-    model_error: ModelErrorSpec = field(default_factory=ModelErrorSpec)  # default: the nominal robot
-    seed: int = 0  # seeds the model error (uniform mode) and the sensor noise
-    sigma_q: float = 4e-4  # rad, Gaussian noise on measured q
-    sigma_qd: float = 0.03  # rad/s, Gaussian noise on measured qd
-    payload_kg: float = 0.0  # unknown payload at the tool (not in the controller's model)
-    disturbance_start_s: float = math.inf  # external disturbance: a step of these joint torques
-    disturbance_nm: tuple = ()  # from disturbance_start_s on; () = none
-    # the bus plant's command guard (services.plant_sim): N m/s torque-rate limit where a module has
-    # no limits.torque_rate, and the watchdog: safe stop after this many control periods without a command
-    torque_rate_limit: float = 1000.0
-    watchdog_periods: int = 20
-
-    def __post_init__(self):
-        w = "plant"
-        if _number(self.rate_hz, f"{w}.rate_hz") <= 0:
-            raise InputError(f"{w}.rate_hz", f"must be positive, got {self.rate_hz!r}")
-        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or not 1 <= self.substeps <= 1000:
-            raise InputError(f"{w}.substeps", f"must be an integer in 1..1000, got {self.substeps!r}")
-        if not isinstance(self.model_error, ModelErrorSpec):
-            raise InputError(f"{w}.model_error", "must be a ModelErrorSpec")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise InputError(f"{w}.seed", f"must be a non-negative integer, got {self.seed!r}")
-        for name in ("sigma_q", "sigma_qd", "payload_kg"):
-            _nonneg(getattr(self, name), f"{w}.{name}")
-        if _number(self.torque_rate_limit, f"{w}.torque_rate_limit") <= 0:
-            raise InputError(f"{w}.torque_rate_limit", f"must be positive, got {self.torque_rate_limit!r}")
-        if isinstance(self.watchdog_periods, bool) or not isinstance(self.watchdog_periods, int) \
-                or self.watchdog_periods < 1:
-            raise InputError(f"{w}.watchdog_periods", f"must be a positive integer, got {self.watchdog_periods!r}")
-        start = self.disturbance_start_s
-        if isinstance(start, bool) or not isinstance(start, (int, float)) or math.isnan(start) or start < 0:
-            raise InputError(f"{w}.disturbance_start_s", f"must be a non-negative number or inf, got {start!r}")
-        if not isinstance(self.disturbance_nm, tuple):
-            raise InputError(f"{w}.disturbance_nm", "must be a tuple of joint torques")
-        for k, d in enumerate(self.disturbance_nm):
-            _number(d, f"{w}.disturbance_nm[{k}]")
-
-    @classmethod
-    def from_dict(cls, d: dict, where: str = "plant") -> "PlantSpec":
-        """From JSON: ``model_error`` an object, ``disturbance_start_s`` null or absent for none."""
-        _check_keys(d, {f.name for f in fields(cls)}, where)
-        kw = dict(d)
-        if "model_error" in kw:
-            kw["model_error"] = ModelErrorSpec.from_dict(kw["model_error"], f"{where}.model_error")
-        if kw.get("disturbance_start_s", 0.0) is None:
-            kw["disturbance_start_s"] = math.inf
-        if "disturbance_nm" in kw:
-            if not isinstance(kw["disturbance_nm"], (list, tuple)):
-                raise InputError(f"{where}.disturbance_nm", "must be a list of joint torques (N m)")
-            kw["disturbance_nm"] = tuple(kw["disturbance_nm"])
-        try:
-            return cls(**kw)
-        except InputError as e:
-            raise InputError(e.where.replace("plant", where, 1), e.reason) from None
-
-    def to_dict(self) -> dict:
-        me = self.model_error
-        return {"rate_hz": self.rate_hz, "substeps": self.substeps, "seed": self.seed,
-                "model_error": {"mass": me.mass, "inertia": me.inertia, "com": me.com, "friction": me.friction,
-                                "motor_inertia": me.motor_inertia, "mode": me.mode},
-                "sigma_q": self.sigma_q, "sigma_qd": self.sigma_qd, "payload_kg": self.payload_kg,
-                "disturbance_start_s": None if math.isinf(self.disturbance_start_s) else self.disturbance_start_s,
-                "disturbance_nm": list(self.disturbance_nm), "torque_rate_limit": self.torque_rate_limit,
-                "watchdog_periods": self.watchdog_periods}
 
 
 class Plant:

@@ -51,7 +51,7 @@ SCHEMAS = {
         "error_norm": _NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
         "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT},
         "flags": {"type": "array", "items": _STRING}, "dof": {"type": "integer", "minimum": 1},
-        "q": _NUMBERS, "q_d": _NUMBERS}),
+        "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT}),
 }
 _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnostics"}
 
@@ -154,6 +154,7 @@ def record_run(recorder: Recorder, result: SimulationResult, plant: Plant) -> st
     every = max(1, int(round(result.rate_hz / OFFLINE_DIAGNOSTICS_HZ)))
     step_us = 1e6 * result.wall_s / steps if steps else 0.0
     plant.reset(result.q_d[0])
+    limited = np.cumsum(result.rate_limited)  # rate-limited cycles so far
     for k in range(steps):
         t = float(result.t[k])
         if not np.array_equal(plant.true_state()[0], result.q_true[k]):
@@ -169,8 +170,11 @@ def record_run(recorder: Recorder, result: SimulationResult, plant: Plant) -> st
                 kappa_eff=float(result.kappa_eff[k]), rho_norm=float(result.rho_norm[k]),
                 psd_max=float(result.psd_max[updates[-1]]) if updates.size else None,
                 error_norm=float(np.linalg.norm(result.e[k])), loop_us_p50=step_us, loop_us_p99=step_us,
-                missed_deadlines=0, cycles=k + 1, dropped={}, flags=["saturated"] if result.saturated[k] else [],
-                dof=len(result.joint_names), q=q.tolist(), q_d=result.q_d[k].tolist()), t, robot)
+                missed_deadlines=0, cycles=k + 1, dropped={},
+                flags=[f for f, on in (("rate_limited", result.rate_limited[k]), ("saturated", result.saturated[k]))
+                       if on],
+                dof=len(result.joint_names), q=q.tolist(), q_d=result.q_d[k].tolist(),
+                rate_limited=int(limited[k])), t, robot)
         plant.step(result.tau[k])
     return robot
 

@@ -1,6 +1,11 @@
 """The plant's side of the bus contract as pure per-cycle logic (docs/plant-contract.md): the
-command gate with its watchdog and safe state, and the final torque guard (limits and rate).
-Used by the MuJoCo plant service, the real-robot adapters and, for the guard, the controller."""
+command gate with its watchdogs (counted in published states, or on a wall clock passed in) and safe
+state, and the final torque guard (limits and rate). No I/O and no clock of its own: used by every
+plant through services.adapters.base (MuJoCo, ROS 2, Franka) and, for the guard, by the controller.
+
+The torque-rate limit is the modules' own ``limits.torque_rate`` times the control period; a joint
+whose module gives none (inf) is unlimited in rate and only the torque limit applies. There is no
+fallback rate."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -9,7 +14,8 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from .dynamics import gravity_torque
+from .deployment import DeploymentSpec
+from .dynamics import gravity_torque, pinocchio_model
 from .errors import InputError
 from .messages import TorqueCommand
 from .model import RobotModel
@@ -24,13 +30,23 @@ WIRE_STATUS = {"idle": "waiting", "waiting": "waiting", "running": "ok", "safe":
 @dataclass(frozen=True, eq=False)
 class PlantDeployment:
     """What a plant keeps of a deployment: id, model, control period, the nominal Pinocchio model
-    (for the safe state's hold torque), and the adapter's own context (e.g. a joint-name mapping)."""
+    (for the safe state's hold torque), the adapter's own context (e.g. a joint-name mapping, the
+    simulated robot), whether the robot starts afresh with it (``restart``: a simulator rebuilt at
+    rest; no hand-over from the previous deployment) and its own watchdog (periods; None: the gate's)."""
 
     id: str
     model: RobotModel
     period_s: float
     pin_model: pin.Model
     context: Any = None
+    restart: bool = False
+    watchdog_periods: int | None = None
+
+
+def plant_deployment(spec: DeploymentSpec, context: Any = None, **kw) -> PlantDeployment:
+    """What a plant keeps of ``spec`` (the nominal model, the control period), with the adapter's
+    ``context``; ``kw``: the other PlantDeployment fields."""
+    return PlantDeployment(spec.id, spec.model, spec.period_s, pinocchio_model(spec.model), context, **kw)
 
 
 def guard_torque(tau: np.ndarray, last: np.ndarray, limit: np.ndarray, max_step: np.ndarray) -> np.ndarray:
@@ -49,6 +65,11 @@ def guard_torque(tau: np.ndarray, last: np.ndarray, limit: np.ndarray, max_step:
     return u
 
 
+def _check_watchdog(periods) -> None:
+    if isinstance(periods, bool) or not isinstance(periods, int) or periods < 1:
+        raise InputError("plant watchdog_periods", f"must be a positive integer, got {periods!r}")
+
+
 class CommandGate:
     """The command side of one plant: per-cycle state, no I/O, not thread-safe (PlantAdapter locks).
 
@@ -56,17 +77,22 @@ class CommandGate:
     applied and the watchdog is not armed), ``running`` (valid commands arrive), ``safe`` (the
     watchdog fired: the stale command is no longer applied, the plant holds; only a fresh deployment
     or ``resume()`` leaves it). In ``idle`` and ``safe`` the published states echo deployment id "".
+
+    Two watchdogs, both pure: ``state_published`` counts the states published without a valid command
+    (a plant that publishes once per period), ``wall_clock_watchdog(now, min_s)`` compares the time
+    passed in with that of the last valid ``offer`` (a plant that publishes only in answer to commands).
     """
 
     def __init__(self, watchdog_periods: int = DEFAULT_WATCHDOG_PERIODS, limit_rate: bool = True):
-        if isinstance(watchdog_periods, bool) or not isinstance(watchdog_periods, int) or watchdog_periods < 1:
-            raise InputError("plant watchdog_periods", f"must be a positive integer, got {watchdog_periods!r}")
-        self.watchdog_periods = watchdog_periods
+        _check_watchdog(watchdog_periods)
+        self.default_watchdog_periods = watchdog_periods
+        self.watchdog_periods = watchdog_periods  # the current deployment's, else the default
         self.limit_rate = limit_rate
         self.deployment: PlantDeployment | None = None
         self.mode = "idle"
         self.latest_seq = 0  # seq of the latest published state (seqs start at 1)
         self.last_command_seq = 0
+        self.last_command_time = 0.0  # the ``now`` of the last valid offer (the wall-clock watchdog)
         self.periods_without_command = 0
         self.applied: np.ndarray | None = None  # the last torque let through (or hold torque)
         self.dropped: dict[str, int] = {}  # refused commands by reason
@@ -93,20 +119,33 @@ class CommandGate:
     def deploy(self, deployment: PlantDeployment) -> None:
         """Switch to a fresh deployment (this leaves the safe state). With the same joint count a
         running plant keeps running, and the previous deployment's commands stay valid until the
-        first command of the new one arrives; otherwise the plant waits for its first command."""
+        first command of the new one arrives; otherwise, and always for a ``restart`` (the robot
+        rebuilt at rest), the plant waits for its first command, from zero torque, and a restart
+        refuses commands answering states published before it (they were another robot's)."""
+        if deployment.watchdog_periods is not None:
+            _check_watchdog(deployment.watchdog_periods)
         old = self.deployment
-        same_joints = old is not None and old.model.dof == deployment.model.dof
+        same_joints = old is not None and old.model.dof == deployment.model.dof and not deployment.restart
         keep_running = same_joints and self.mode == "running"
         self._grace_id = old.id if keep_running else None
         if not same_joints or self.applied is None:
             self.applied = np.zeros(deployment.model.dof)
+        if deployment.restart:
+            self.last_command_seq = self.latest_seq
         self.deployment = deployment
+        self.watchdog_periods = deployment.watchdog_periods or self.default_watchdog_periods
         self._pin_data = deployment.pin_model.createData()
         limits = deployment.model.limits
+        # the modules' own rate limit; inf (a module without one) stays inf: unlimited in rate
         self._max_step = (limits.torque_rate * deployment.period_s if self.limit_rate
                           else np.full(limits.torque.shape, np.inf))
         self.periods_without_command = 0
         self.mode = "running" if keep_running else "waiting"
+
+    @property
+    def max_step(self) -> np.ndarray | None:
+        """The torque change the guard allows per period (rate limit times period; inf: unlimited)."""
+        return None if self._max_step is None else self._max_step.copy()
 
     def resume(self) -> bool:
         """Leave the safe state for ``waiting`` (explicit operator resume); False if not in it."""
@@ -124,6 +163,19 @@ class CommandGate:
         self.periods_without_command += 1
         if self.periods_without_command > self.watchdog_periods:
             return self.trip(f"no valid command for {self.watchdog_periods} control periods")
+        return None
+
+    def wall_clock_watchdog(self, now: float, min_s: float = 0.0) -> str | None:
+        """The watchdog on a wall clock, for a plant that publishes states only in answer to commands
+        (a lockstep simulator): while running, trip when no valid command came for ``watchdog_periods``
+        control periods, and for at least ``min_s``, before ``now`` (the clock of ``offer``'s ``now``).
+        The trip reason if it fires now."""
+        if self.mode != "running":
+            return None
+        limit = max(self.watchdog_periods * self.deployment.period_s, min_s)
+        if now - self.last_command_time > limit:
+            return self.trip(f"no valid command for {self.watchdog_periods} control periods "
+                             f"(wall clock, {limit:g} s)")
         return None
 
     def trip(self, reason: str) -> str:
@@ -155,8 +207,9 @@ class CommandGate:
             return "stale"
         return None
 
-    def offer(self, cmd: TorqueCommand) -> tuple[np.ndarray | None, str | None]:
-        """(the guarded torque to apply, None) for a valid command, else (None, the refusal reason)."""
+    def offer(self, cmd: TorqueCommand, now: float = 0.0) -> tuple[np.ndarray | None, str | None]:
+        """(the guarded torque to apply, None) for a valid command, else (None, the refusal reason).
+        ``now``: when it arrived, on the clock of ``wall_clock_watchdog`` (unused otherwise)."""
         reason = self.refusal(cmd)
         if reason is None:
             try:
@@ -168,6 +221,7 @@ class CommandGate:
             return None, reason
         self.applied = u
         self.last_command_seq = cmd.seq
+        self.last_command_time = now
         self.periods_without_command = 0
         self.mode = "running"
         if cmd.deployment_id == self.deployment.id:

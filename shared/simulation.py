@@ -1,12 +1,13 @@
-"""The paper's experiments offline (Sec. IV and V): one process, the real plant and controller, the
-loop measure -> controller.step -> plant.step at the control rate; scenario files and metrics.
+"""The paper's experiments offline (Sec. IV and V): one process, the MuJoCo plant and the deployed
+control path (the control cycle and the plant's command gate, as on the bus) at the control rate;
+scenario files and metrics.
 """
 from __future__ import annotations
 
+import collections
 import json
 import math
 import time
-import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -14,15 +15,22 @@ from typing import Callable
 import numpy as np
 
 from .assembly import Assembly, load_assembly
-from .control import CONTROLLERS, ControlSettings, Reference, make_controller, make_deployment
+from .control import CONTROLLERS, ControlSettings, make_deployment
+from .cycle import ControlCycle, prepare
+from .deployment import local_spec
 from .errors import InputError
-from .library import ModuleLibrary, _check_keys, _number, load_library
-from .model import Limits, RobotModel, build_model
-from .plant import Plant, PlantSpec
-from .trajectory import PointToPoint, Trajectory, trajectory_from_dict
+from .library import ModuleLibrary
+from .library_loader import load_library
+from .messages import JointState
+from .model import build_model
+from .motion import list_scenarios, resolve_scenario
+from .plant import Plant
+from .plant_spec import PlantSpec
+from .safety import CommandGate, plant_deployment
+from .trajectory import Trajectory, trajectory_from_dict
 from .tuner import psd_noise_level
+from .validation import check_keys, number
 
-SCENARIOS_ROOT = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
 # psd_in_band_fraction counts tuner updates after this settling time (kappa_C starts low on purpose)
 PSD_SETTLING_S = 5.0
 # recovery after the disturbance step: the rest of the run (at least 1 s of it) back within this
@@ -30,6 +38,7 @@ PSD_SETTLING_S = 5.0
 RECOVERY_MIN_TAIL_S = 1.0
 RECOVERY_FACTOR = 1.5
 PRE_DISTURBANCE_S = 5.0
+MAX_DELAY_CYCLES = 10
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,16 +50,18 @@ class SimulationResult:
     controller: str
     joint_names: tuple[str, ...]
     rate_hz: float
+    delay_cycles: int  # a command was applied this many cycles after its state
     t: np.ndarray  # (k,) s
     q_true: np.ndarray  # (k, n)
     q_d: np.ndarray  # (k, n)
     e: np.ndarray  # (k, n)
-    tau: np.ndarray  # (k, n) commanded torque
-    tau_robust: np.ndarray  # (k, n) robust term u_r
+    tau: np.ndarray  # (k, n) torque the plant applied
+    tau_robust: np.ndarray  # (k, n) robust torque applied (u_r less what saturation and the rate limit cut)
     kappa_c: np.ndarray  # (k,)
     kappa_eff: np.ndarray  # (k,)
     rho_norm: np.ndarray  # (k,)
     saturated: np.ndarray  # (k,) bool: the controller clipped the torque
+    rate_limited: np.ndarray  # (k,) bool: the torque-rate limit changed the command
     tuner_t: np.ndarray  # (m,) s, time of each tuner update
     psd_max: np.ndarray  # (m,) max_j PSD_m of that update's batch
     psd_band: tuple[float, float] | None  # (PSD_min, PSD_max) of eq. 30, None without a tuner
@@ -68,49 +79,68 @@ class SimulationResult:
 
 
 def run(assembly: Assembly, plant_spec: PlantSpec, settings: ControlSettings, trajectory: Trajectory,
-        duration_s: float, controller_kind: str, *, library: ModuleLibrary | None = None,
+        duration_s: float, controller_kind: str, *, library: ModuleLibrary | None = None, delay_cycles: int = 0,
         progress: Callable[[float], None] | None = None) -> SimulationResult:
     """Simulate ``duration_s`` seconds of ``controller_kind`` on the plant, starting at rest at the
-    trajectory's start. ``progress`` (optional) is called with the simulated seconds done, ~1 Hz."""
+    trajectory's start, through the deployed path: the control cycle (``shared.cycle``, with the
+    torque-rate limit) and the plant's command gate (``shared.safety``), each command applied
+    ``delay_cycles`` periods after its state (0: at once, as the paper simulated; before the first
+    command the gate's hold torque). ``progress`` (optional) is called with the simulated seconds
+    done, ~1 Hz."""
     if controller_kind not in CONTROLLERS:
         raise InputError("simulation.controller", f"must be one of {list(CONTROLLERS)}, got {controller_kind!r}")
-    if _number(duration_s, "simulation.duration_s") <= 0:
+    if number(duration_s, "simulation.duration_s") <= 0:
         raise InputError("simulation.duration_s", f"must be positive, got {duration_s!r}")
+    if isinstance(delay_cycles, bool) or not isinstance(delay_cycles, int) or not 0 <= delay_cycles <= MAX_DELAY_CYCLES:
+        raise InputError("simulation.delay_cycles", f"must be an integer in 0..{MAX_DELAY_CYCLES}, got {delay_cycles!r}")
     if settings.rate_hz != plant_spec.rate_hz:
         raise InputError("control.rate_hz", f"{settings.rate_hz} Hz differs from plant.rate_hz "
                                             f"{plant_spec.rate_hz} Hz")
     library = load_library(assembly.library, assembly.source_dir) if library is None else library
-    model = build_model(assembly, library)
+    settings = replace(settings, controller=controller_kind)
+    spec = local_spec(f"{assembly.name}/{controller_kind}", assembly, settings, plant_spec, library)
+    model = spec.model
     if trajectory.dof != model.dof:
         raise InputError("trajectory", f"has {trajectory.dof} joints, the assembly {assembly.name!r} has {model.dof}")
-    settings = replace(settings, controller=controller_kind)
-    controller = make_controller(make_deployment(model, settings, f"{assembly.name}/{controller_kind}"))
+    cycle = ControlCycle({}, "lockstep")  # sim time: no deadlines to miss
+    cycle.deploy(prepare(spec, make_deployment(model, settings, spec.id)))
+    cycle.follow(trajectory)
+    gate = CommandGate(plant_spec.watchdog_periods)
+    gate.deploy(plant_deployment(spec))
     plant = Plant(assembly, plant_spec, library)
     rate = settings.rate_hz
     steps = int(round(duration_s * rate))
-    t = np.arange(steps) / rate
-    ref = trajectory.sample_many(t)
-    plant.reset(ref.q[0])
-    controller.reset()
+    plant.reset(trajectory.sample(0.0).q)
     n = model.dof
-    q_true, tau, tau_r = np.empty((steps, n)), np.empty((steps, n)), np.empty((steps, n))
-    kappa_c, kappa_eff, rho, saturated = np.empty(steps), np.empty(steps), np.empty(steps), np.empty(steps, bool)
+    q_true, q_d = np.empty((steps, n)), np.empty((steps, n))
+    tau, tau_r = np.empty((steps, n)), np.empty((steps, n))
+    kappa_c, kappa_eff, rho = np.empty(steps), np.empty(steps), np.empty(steps)
+    saturated, rate_limited = np.empty(steps, bool), np.empty(steps, bool)
     tuner_t, psd = [], []
     last_psd = None
+    in_flight = collections.deque()  # commands on their way to the plant
     report_every = max(int(rate), 1)
     start = time.perf_counter()
     for k in range(steps):
         q_true[k] = plant.true_state()[0]
         q, qd = plant.measure()
-        result = controller.step(q, qd, Reference(ref.q[k], ref.qd[k], ref.qdd[k]))
-        plant.step(result.tau)
-        d = result.diagnostics
-        tau[k], tau_r[k] = result.tau, result.tau_robust
+        gate.state_published(k + 1)
+        state = JointState(k + 1, plant.time, q, qd, gate.echo_id, gate.status)
+        in_flight.append(cycle.on_state(state, plant.time))
+        if len(in_flight) > delay_cycles and (command := in_flight.popleft()) is not None:
+            gate.offer(command)
+        applied = gate.torque()
+        plant.step(gate.hold_torque(q, qd) if applied is None else applied)
+        step = cycle.step
+        if step is None:
+            raise RuntimeError(f"the control cycle gave no command at step {k}: {cycle.notes}")
+        d = step.diagnostics
+        tau[k], tau_r[k], q_d[k] = plant.applied_torque, step.tau_robust, cycle.q_d
         kappa_c[k], kappa_eff[k], rho[k] = d.kappa_c, d.kappa_eff, d.rho_norm
-        saturated[k] = "saturated" in d.flags
+        saturated[k], rate_limited[k] = "saturated" in d.flags, "rate_limited" in d.flags
         # a tuner update is a new PSD value (the diagnostics repeat the last one in between)
         if d.psd_max is not None and d.psd_max != last_psd:
-            tuner_t.append(t[k])
+            tuner_t.append(k / rate)
             psd.append(d.psd_max)
             last_psd = d.psd_max
         if progress is not None and (k + 1) % report_every == 0:
@@ -120,12 +150,12 @@ def run(assembly: Assembly, plant_spec: PlantSpec, settings: ControlSettings, tr
     band = (psd_noise_level(settings.sigma_u_min, rate), psd_noise_level(settings.sigma_u_max, rate)) \
         if has_tuner else None
     return SimulationResult(
-        assembly=assembly.name, controller=controller_kind, joint_names=model.joint_names, rate_hz=rate, t=t,
-        q_true=q_true, q_d=ref.q, e=ref.q - q_true, tau=tau, tau_robust=tau_r, kappa_c=kappa_c,
-        kappa_eff=kappa_eff, rho_norm=rho, saturated=saturated, tuner_t=np.asarray(tuner_t),
-        psd_max=np.asarray(psd), psd_band=band, psd_cutoff_hz=float(settings.psd_cutoff_hz),
-        disturbance_start_s=plant_spec.disturbance_start_s
-        if plant_spec.disturbance_nm else math.inf, wall_s=wall)
+        assembly=assembly.name, controller=controller_kind, joint_names=model.joint_names, rate_hz=rate,
+        delay_cycles=delay_cycles, t=np.arange(steps) / rate, q_true=q_true, q_d=q_d, e=q_d - q_true, tau=tau,
+        tau_robust=tau_r, kappa_c=kappa_c, kappa_eff=kappa_eff, rho_norm=rho, saturated=saturated,
+        rate_limited=rate_limited, tuner_t=np.asarray(tuner_t), psd_max=np.asarray(psd), psd_band=band,
+        psd_cutoff_hz=float(settings.psd_cutoff_hz),
+        disturbance_start_s=plant_spec.disturbance_start_s if plant_spec.disturbance_nm else math.inf, wall_s=wall)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -176,6 +206,8 @@ def metrics(result: SimulationResult) -> dict:
         "torque_rms_nm": _rms(np.linalg.norm(result.tau, axis=1)),
         "torque_highfreq_rms_nm": _rms(np.linalg.norm(hf, axis=1)),
         "saturated_fraction": float(result.saturated.mean()),
+        "rate_limited_fraction": float(result.rate_limited.mean()),
+        "delay_cycles": result.delay_cycles,
         "kappa_final": float(result.kappa_c[-1]) if result.psd_band is not None else None,
         "kappa_max": float(result.kappa_c.max()) if result.psd_band is not None else None,
         "kappa_eff_min_margin": float((result.kappa_eff - 1.0 - result.rho_norm).min())
@@ -221,22 +253,10 @@ class Scenario:
         return trajectory_from_dict(self.trajectory, build_model(assembly, library), "scenario.trajectory")
 
 
-def resolve_scenario(ref: str | Path) -> Path:
-    """A path, or the name of a shipped scenario (``panda`` -> deploy/scenarios/panda.json)."""
-    p = Path(ref)
-    if p.exists() or p.suffix == ".json" or "/" in str(ref):
-        return p
-    return SCENARIOS_ROOT / f"{ref}.json"
-
-
-def list_scenarios() -> list[str]:
-    return sorted(p.stem for p in SCENARIOS_ROOT.glob("*.json"))
-
-
 def scenario_from_dict(data: dict) -> Scenario:
     """A scenario from its JSON object; every field is checked (InputError names the field)."""
     w = "scenario"
-    _check_keys(data, _SCENARIO_KEYS, w)
+    check_keys(data, _SCENARIO_KEYS, w)
     for key in ("name", "assemblies", "controllers", "duration_s", "trajectory"):
         if key not in data:
             raise InputError(f"{w}.{key}", "missing")
@@ -254,7 +274,7 @@ def scenario_from_dict(data: dict) -> Scenario:
     controllers = data["controllers"]
     if not isinstance(controllers, list) or not controllers or any(c not in CONTROLLERS for c in controllers):
         raise InputError(f"{w}.controllers", f"must be a non-empty list of {list(CONTROLLERS)}, got {controllers!r}")
-    duration = _number(data["duration_s"], f"{w}.duration_s")
+    duration = number(data["duration_s"], f"{w}.duration_s")
     if duration <= 0:
         raise InputError(f"{w}.duration_s", f"must be positive, got {duration}")
     plant = PlantSpec.from_dict(data.get("plant", {}), f"{w}.plant")
@@ -294,9 +314,10 @@ def load_scenario(ref: str | Path) -> Scenario:
 
 
 def run_scenario(scenario: Scenario, *, duration_s: float | None = None, seed: int | None = None,
+                 delay_cycles: int = 0,
                  progress: Callable[[str, float], None] | None = None) -> list[SimulationResult]:
     """Every (assembly, controller) run of the scenario; ``seed`` replaces the plant's and the
-    controller's seeds; ``progress(label, simulated_seconds)`` is forwarded from ``run``."""
+    controller's seeds; ``delay_cycles`` and ``progress(label, simulated_seconds)`` go to ``run``."""
     duration = scenario.duration_s if duration_s is None else duration_s
     plant, control = scenario.plant, scenario.control
     if seed is not None:
@@ -308,51 +329,5 @@ def run_scenario(scenario: Scenario, *, duration_s: float | None = None, seed: i
         for kind in scenario.controllers:
             label = f"{assembly.name}/{kind}"
             results.append(run(assembly, plant, control, trajectory, duration, kind, library=library,
-                               progress=None if progress is None else (lambda s, label=label: progress(label, s))))
+                               delay_cycles=delay_cycles, progress=None if progress is None else (lambda s, label=label: progress(label, s))))
     return results
-
-
-# ---------------------------------------------------------------------------------------------
-# Named trajectories and moves (what the controller service follows and config_api validates)
-# ---------------------------------------------------------------------------------------------
-# "paper" names the trajectory of the first shipped scenario that runs the active assembly, else this one
-PAPER_DEFAULT_SCENARIO = "paper-assemblies"
-
-
-def scenario_trajectories() -> dict[str, tuple[list, dict]]:
-    """Scenario name -> (its assembly names, its trajectory spec), for every shipped scenario."""
-    named = {}
-    for name in list_scenarios():
-        try:
-            data = json.loads(resolve_scenario(name).read_text())
-            named[name] = (list(data.get("assemblies", [])), dict(data["trajectory"]))
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            warnings.warn(f"scenario {name!r} has no readable trajectory, skipped: {e}", stacklevel=2)
-    return named
-
-
-def named_trajectory(name: str, model: RobotModel, q0: np.ndarray, named: dict):
-    """The trajectory of scenario ``name`` started at ``q0`` (eq. 32's q(t0)), within the limits."""
-    if name == "paper":
-        name = next((n for n, (assemblies, _) in named.items() if model.name in assemblies), PAPER_DEFAULT_SCENARIO)
-    if name not in named:
-        raise InputError("trajectory.name", f"unknown trajectory {name!r}; known: {['paper', *named]}")
-    spec = dict(named[name][1])
-    spec[{"point_to_point": "q_start", "hold": "q"}.get(spec.get("kind"), "q0")] = [float(x) for x in q0]
-    return trajectory_from_dict(spec, model, f"trajectory {name!r}")
-
-
-def move_to(q_start: np.ndarray, target, limits: Limits, duration_s: float | None) -> PointToPoint:
-    """A rest-to-rest quintic to ``target``; slowed down (a lower fraction of the velocity and
-    acceleration limits) to last at least ``duration_s``."""
-    move = PointToPoint(q_start, target, limits)
-    if duration_s is None or move.duration >= duration_s:
-        return move
-    lo, hi = 0.0, move.fraction  # the duration decreases with the fraction: bisect for duration_s
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if PointToPoint(q_start, target, limits, mid).duration >= duration_s:
-            lo = mid
-        else:
-            hi = mid
-    return PointToPoint(q_start, target, limits, lo) if lo > 0 else move

@@ -6,7 +6,8 @@ import numpy as np
 
 from .assembly import Assembly, assembly_from_dict
 from .errors import InputError
-from .library import ModuleLibrary, load_library
+from .library import ModuleLibrary
+from .library_loader import load_library
 from .model import connect_modules
 
 

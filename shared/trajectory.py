@@ -18,8 +18,8 @@ import numpy as np
 
 from .control import Reference
 from .errors import InputError
-from .library import _check_keys, _number
 from .model import Limits, RobotModel
+from .validation import check_keys, number
 
 # quintic s(x) = 10x^3 - 15x^4 + 6x^5 on x in [0, 1]: max s' = 15/8 (x = 1/2), max |s''| = 10/sqrt(3)
 _QUINTIC_PEAK_VELOCITY = 15.0 / 8.0
@@ -111,7 +111,7 @@ def sin_squared_within(model: RobotModel, omega, scale: float, q0=None) -> SinSq
     omega = omega[:model.dof]
     if np.any(omega <= 0):
         raise InputError("trajectory.omega", "must be positive")
-    if not 0.0 < _number(scale, "trajectory.scale") <= 1.0:
+    if not 0.0 < number(scale, "trajectory.scale") <= 1.0:
         raise InputError("trajectory.scale", f"must be in (0, 1], got {scale!r}")
     q0 = rest_configuration(lim) if q0 is None else _vector(q0, model.dof, "trajectory.q0")
     up, down = lim.position_upper - q0, q0 - lim.position_lower
@@ -135,7 +135,7 @@ class PointToPoint:
     def __post_init__(self):
         start = _vector(self.q_start, self.limits.velocity.size, "trajectory.q_start")
         goal = _vector(self.q_goal, start.size, "trajectory.q_goal")
-        if not 0.0 < _number(self.fraction, "trajectory.fraction") <= 1.0:
+        if not 0.0 < number(self.fraction, "trajectory.fraction") <= 1.0:
             raise InputError("trajectory.fraction", f"must be in (0, 1], got {self.fraction!r}")
         for name, q in (("q_start", start), ("q_goal", goal)):
             bad = np.flatnonzero((q < self.limits.position_lower) | (q > self.limits.position_upper))
@@ -238,7 +238,7 @@ def trajectory_from_dict(d: dict, model: RobotModel, where: str = "trajectory") 
     hold), checked against the model's limits; a missing ``q0``/``q`` is the rest configuration."""
     if not isinstance(d, dict) or d.get("kind") not in _KINDS:
         raise InputError(f"{where}.kind", f"must be one of {sorted(_KINDS)}")
-    _check_keys(d, _KINDS[d["kind"]], where)
+    check_keys(d, _KINDS[d["kind"]], where)
     rest = rest_configuration(model.limits)
     try:
         if d["kind"] == "sin_squared":

@@ -13,8 +13,8 @@ from .dynamics import TOOL_FRAME, link_inertia
 from .errors import InputError
 from .library import ViscousCoulomb
 from .model import RobotModel
+from .urdf_library import NAMESPACE
 
-NAMESPACE = "https://mrrctl.invalid/urdf"
 ET.register_namespace("mrrctl", NAMESPACE)
 _MODEL_TAG = f"{{{NAMESPACE}}}model"
 _JOINT_TAG = f"{{{NAMESPACE}}}joint"

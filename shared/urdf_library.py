@@ -9,10 +9,12 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from .errors import InputError
-from .library import (_PROXIMAL, Body, Connector, GazSigmoid, Joint, JointLimits, Module, Uncertain,
-                      ViscousCoulomb, check_inertia)
-from .model import standard_parameters
-from .urdf import NAMESPACE
+from .inertia import standard_parameters
+from .library import PROXIMAL, Body, Connector, GazSigmoid, Joint, JointLimits, Module, Uncertain, ViscousCoulomb
+from .validation import check_inertia
+
+# the namespace of the mrrctl: elements (armature, gravity, ...) that shared.urdf writes into a URDF
+NAMESPACE = "https://mrrctl.invalid/urdf"
 
 
 def _floats(text: str | None, count: int, where: str, default=None) -> np.ndarray:
@@ -109,7 +111,7 @@ def parse_urdf(text: str, name: str) -> tuple[list[Module], np.ndarray | None]:
     # parameters so far, transform from that body to the current URDF link, proximal connectors)
     module_id, module_name, pending_bodies, joint = f"{name}_base", f"{name} base", [], None
     body_id, body_pi, T_in_body = f"{name}_base", _link_params(links[current], np.eye(4)), np.eye(4)
-    proximal_on_body = [Connector("base", _PROXIMAL, "f", "base", ())]
+    proximal_on_body = [Connector("base", PROXIMAL, "f", "base", ())]
     while True:
         out = by_parent.get(current, [])
         if len(out) > 1:
@@ -164,7 +166,7 @@ def parse_urdf(text: str, name: str) -> tuple[list[Module], np.ndarray | None]:
         prox_id = f"{module_id}_in"
         pending_bodies = [Body(prox_id, Uncertain.exact(0.0), Uncertain.exact(np.zeros(3)),
                                Uncertain.exact(np.zeros((3, 3))),
-                               (Connector(f"{module_id}_proximal", _PROXIMAL, "f", conn, ()),))]
+                               (Connector(f"{module_id}_proximal", PROXIMAL, "f", conn, ()),))]
         joint = Joint(jname, prox_id, child, Ra, Ra.T.copy(), limits, gear,
                       Uncertain.exact(armature / gear ** 2), kind_f, Uncertain.exact(params))
         body_id, body_pi, T_in_body, current, proximal_on_body = child, _link_params(links[child], np.eye(4)), \
@@ -175,7 +177,7 @@ def parse_urdf(text: str, name: str) -> tuple[list[Module], np.ndarray | None]:
     modules.append(Module(module_id, module_name, tuple(pending_bodies + [body]), (joint,)))
     flange = Body(f"{name}_flange", Uncertain.exact(0.0), Uncertain.exact(np.zeros(3)),
                   Uncertain.exact(np.zeros((3, 3))),
-                  (Connector(f"{name}_flange_proximal", _PROXIMAL, "f", conn, ()),
+                  (Connector(f"{name}_flange_proximal", PROXIMAL, "f", conn, ()),
                    Connector(f"{name}_flange_eef", T_in_body, "m", "eef", ())))
     modules.append(Module(f"{name}_flange", f"{name} flange", (flange,), ()))
     return modules, gravity

@@ -19,7 +19,8 @@ from shared.assembly import load_assembly
 from shared.bounds import BOUND_METHODS, IANEA, ExactHull, make_bound
 from shared.dynamics import pinocchio_model
 from shared.errors import InputError
-from shared.library import FRICTION_MODELS, Uncertain, UncertaintySpec, load_library, make_library, map_nominals
+from shared.library import FRICTION_MODELS, Uncertain, UncertaintySpec, make_library, map_nominals
+from shared.library_loader import load_library
 from shared.model import _vec6, build_model, friction_enclosure, friction_torque
 
 ASSEMBLIES = ["paper-1", "paper-2", "paper-3", "paper-4", "paper-5", "paper-6", "panda"]

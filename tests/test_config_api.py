@@ -1,20 +1,29 @@
 """config_api: the SQLite store, and the real service (uvicorn on a free port, a real SQLite file, a
-private Zenoh bus) without a controller: validation with the real model builder, nothing stored for
-a bad assembly, the DeploymentMsg on the bus and for late joiners, persistence across a restart."""
+private Zenoh bus) without a controller: validation as every receiver validates a deployment, nothing
+stored for a bad assembly, the DeploymentMsg with its design on the bus and for late joiners,
+persistence across a restart (the stored design republished as it was, no new Monte Carlo)."""
 from __future__ import annotations
 
+import asyncio
 import json
 import queue
 import sqlite3
+from dataclasses import fields
 
 import httpx
+import numpy as np
 import pytest
 
-from services.config_api.store import Store
+import shared.control
+import shared.deployment
+from services.config_api.deployer import Deployer
+from services.config_api.schemas import AssemblyIn
+from services.config_api.store import MIGRATIONS, Store
 from shared.assembly import assembly_from_dict
-from shared.control import ControlSettings
+from shared.control import ControlSettings, Gains, make_deployment
+from shared.deployment import build_deployment, deployment_spec
 from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, decode
+from shared.messages import DeploymentMsg, decode, encode
 from stacks import ROOT, PrivateBus, free_port, shipped_stack, wait_gone
 
 ROBOT = "api-test"
@@ -28,11 +37,11 @@ PAPER_2 = json.loads((ROOT / "deploy" / "assemblies" / "paper-2.json").read_text
 def test_store_migrates_once_and_keeps_its_data(tmp_path):
     path = tmp_path / "s.sqlite3"
     store = Store(path)
-    assert store.schema_version() == 2
+    assert store.schema_version() == len(MIGRATIONS) == 3
     aid = store.add_assembly("a", {"name": "a"})
     store.close()
     store = Store(path)  # reopening runs no migration again and keeps the rows
-    assert store.schema_version() == 2 and store.assembly(aid).body == {"name": "a"}
+    assert store.schema_version() == 3 and store.assembly(aid).body == {"name": "a"}
     store.close()
     with sqlite3.connect(path) as db:
         db.execute("UPDATE schema_version SET version = 99")
@@ -59,6 +68,24 @@ def test_store_deployment_lifecycle(tmp_path):
     assert store.with_status("active").id == second
     store.mark_failed(fourth, "bad")
     assert store.deployment(fourth).error == "bad" and store.latest().id == fourth
+
+
+def test_store_keeps_the_design_and_lists_leave_it_out(tmp_path):
+    store = Store(tmp_path / "s.sqlite3")
+    aid = store.add_assembly("a", {})
+    dep = store.add_deployment(aid, {}, {}, "t")
+    assert store.deployment(dep).design is None  # not designed yet
+    design = {"version": 1, "digest": "ab" * 32, "gains": {"kp": [0.1, 1 / 3], "mc_curve": [1e-300, 2.5]},
+              "classical": None}
+    store.mark_pending(dep, {"dof": 2}, design)
+    assert store.deployment(dep).design == design and store.with_status("pending").design == design
+    assert store.latest().design == design
+    # exact floats: the stored JSON gives back the same message bytes
+    assert encode(DeploymentMsg("d", {}, {}, design=store.deployment(dep).design)) == \
+        encode(DeploymentMsg("d", {}, {}, design=design))
+    assert store.history(10)[0].design is None and store.deployment(dep, with_design=False).design is None
+    assert store.latest(with_design=False).design is None and store.deployment(dep, with_design=False).summary == \
+        {"dof": 2}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,11 +179,34 @@ def test_valid_assembly_is_published_and_answered_to_late_joiners(api):
     assert assembly_from_dict(msg.assembly).modules == tuple(PAPER_2["modules"])
     assert ControlSettings.from_dict(msg.settings).kappa_init == 30.0
     assert msg.plant == {}  # the plant's own spec
+    # the design travels with it, made from exactly the inputs a receiver reads from the message
+    spec = deployment_spec(msg)
+    assert msg.design is not None and msg.design["digest"] == spec.digest == summary["design_digest"]
+    reference = make_deployment(spec.model, spec.settings, msg.id).gains  # designed here, independently
+    shipped = build_deployment(spec).gains  # what the controller runs: the shipped gains
+    assert "mc_curve" not in msg.design["gains"] and shipped.mc_curve.size == 0  # Fig. 3's curve stays home
+    for f in fields(Gains):
+        if f.name == "mc_curve":
+            continue
+        want = getattr(reference, f.name)
+        assert np.array_equal(np.asarray(msg.design["gains"][f.name]), want), f.name  # exact, not approx
+        assert np.array_equal(getattr(shipped, f.name), want), f.name
+    assert summary["gains"]["kp"] == reference.kp.tolist() and summary["kappa_max"] == reference.kappa_max
     # a late joiner asks for it
     replies = [r.ok for r in api["bus"].session.get(keys.deployment, timeout=2.0) if r.ok is not None]
     assert [decode(r.payload.to_bytes(), DeploymentMsg).id for r in replies] == [created["deployment_id"]]
     record = httpx.get(f"{api['url']}/deployments/{created['deployment_id']}").json()
     assert record["status"] == "pending" and record["assembly_name"] == "paper-2"
+    # GET answers stay small: the summary names the design by its digest, the design (with its
+    # Monte Carlo curve) is not in them
+    state = httpx.get(f"{api['url']}/deployment").json()
+    listed = httpx.get(f"{api['url']}/deployments").json()["deployments"][0]
+    for answer in (record, state["latest"], listed):
+        assert "design" not in answer and answer["summary"]["design_digest"] == spec.digest
+        assert "mc_curve" not in json.dumps(answer)
+    with sqlite3.connect(api["db"]) as c:  # the design as stored
+        stored = c.execute("SELECT design FROM deployments WHERE id = ?", (msg.id,)).fetchone()[0]
+    assert json.loads(stored) == msg.design
     body = httpx.get(f"{api['url']}/assemblies/{created['assembly_id']}").json()["body"]
     assert body["modules"] == PAPER_2["modules"] and "settings" not in body
     assert httpx.get(f"{api['url']}/assemblies/99999").status_code == 404
@@ -173,6 +223,11 @@ def test_valid_assembly_is_published_and_answered_to_late_joiners(api):
     replies = [r.ok for r in api["bus"].session.get(keys.deployment, timeout=2.0) if r.ok is not None]
     assert [decode(r.payload.to_bytes(), DeploymentMsg).id for r in replies] == [created["deployment_id"]]
     assert httpx.get(f"{api['url']}/deployment").json()["latest"]["id"] == created["deployment_id"]
+    # ... with the stored design as it was: the same bytes as first published
+    again = decode(replies[0].payload.to_bytes(), DeploymentMsg)
+    assert again.design == json.loads(stored) == msg.design
+    assert encode(DeploymentMsg("x", {}, {}, design=again.design)) == encode(DeploymentMsg("x", {}, {},
+                                                                                          design=msg.design))
 
 
 def test_trajectory_body_is_checked_by_the_schema(api):
@@ -181,3 +236,54 @@ def test_trajectory_body_is_checked_by_the_schema(api):
                         ({"kind": "hold", "speed": 2}, "body.speed")):
         answer = httpx.post(f"{api['url']}/trajectory", json=body)
         assert answer.status_code == 422 and answer.json()["detail"]["where"] == where, answer.text
+
+
+# ---------------------------------------------------------------------------------------------
+# A restart, in process: the Deployer on the stored file, its bus link recorded
+# ---------------------------------------------------------------------------------------------
+class RecordingLink:
+    """What the Deployer needs of a BusLink: the deployments it publishes, recorded."""
+
+    def __init__(self):
+        self.on_diagnostics = None
+        self.published: list[tuple[bytes, bool]] = []
+
+    def publish_deployment(self, msg: DeploymentMsg, put: bool = True) -> None:
+        self.published.append((encode(msg), put))
+
+    def latest_diagnostics(self):
+        return None
+
+
+def deployed(path) -> tuple[Store, bytes, str]:
+    """A Store on ``path`` holding one pending deployment of paper-2: (store, published bytes, its id)."""
+    store, link = Store(path), RecordingLink()
+    _, row = asyncio.run(Deployer(store, link).deploy(AssemblyIn(**PAPER_2, settings={"mc_samples": 200}), "t"))
+    assert [put for _, put in link.published] == [True]
+    return store, link.published[0][0], row.id
+
+
+def test_a_restart_republishes_the_stored_design_without_a_new_monte_carlo(tmp_path, monkeypatch):
+    store, first, deployment_id = deployed(tmp_path / "d.sqlite3")
+    stored = store.deployment(deployment_id).design
+    assert decode(first, DeploymentMsg).design == stored
+
+    def no_monte_carlo(*args, **kwargs):
+        raise AssertionError("a restart must not design again")
+
+    monkeypatch.setattr(shared.control, "automatic_gains", no_monte_carlo)
+    monkeypatch.setattr(shared.deployment, "designed", no_monte_carlo)
+    link = RecordingLink()
+    restarted = Deployer(store, link)
+    assert link.published == [(first, True)]  # byte for byte what was published before the restart
+    assert store.deployment(deployment_id).status == "pending" and restarted.state()[1].id == deployment_id
+
+
+def test_a_stored_design_the_library_no_longer_matches_fails_after_a_restart(tmp_path, monkeypatch):
+    store, _, deployment_id = deployed(tmp_path / "d.sqlite3")
+    monkeypatch.setattr(shared.deployment, "_library_bytes_digest", lambda assembly: "the files changed")
+    link = RecordingLink()
+    Deployer(store, link)
+    row = store.deployment(deployment_id)
+    assert link.published == [] and row.status == "failed"
+    assert row.error.startswith("cannot be rebuilt after a restart: ") and "design.digest" in row.error, row.error

@@ -179,6 +179,14 @@ def test_nonfinite_input_gives_a_safe_finite_command(panda, bad, field):
     for _ in range(5):
         ctl.step(q, qd, ref)
     integral, kappa = ctl.integral, ctl.tuner.kappa
+    # the safe command: nominal gravity (recomputed by RNEA at rest) at the last valid q, damped
+    # where qd is finite; the rate limit starts from it here, so that only the safe path is seen
+    pm = pinocchio_model(panda)
+    data = pm.createData()
+    gravity = pin.rnea(pm, data, q, np.zeros(n), np.zeros(n))
+    damping = ctl.deployment.gains.kd[0] * np.diag(np.array(pin.crba(pm, data, q))) * qd
+    expected = np.clip(gravity - (0.0 if field == "qd" else damping), -panda.limits.torque, panda.limits.torque)
+    ctl.start_from(expected)
     args = {"q": q.copy(), "qd": qd.copy(), "ref.q": ref.q.copy(), "ref.qd": ref.qd.copy(), "ref.qdd": ref.qdd.copy()}
     args[field][3] = bad
     r = ctl.step(args["q"], args["qd"], Reference(args["ref.q"], args["ref.qd"], args["ref.qdd"]))
@@ -187,15 +195,7 @@ def test_nonfinite_input_gives_a_safe_finite_command(panda, bad, field):
     assert r.diagnostics.flags == ("nonfinite_input",)
     np.testing.assert_array_equal(ctl.integral, integral)
     assert ctl.tuner.kappa == kappa
-    # the safe command: nominal gravity (recomputed by RNEA at rest) at the last valid q, damped
-    pm = pinocchio_model(panda)
-    data = pm.createData()
-    gravity = pin.rnea(pm, data, q, np.zeros(n), np.zeros(n))
-    if field == "qd":
-        np.testing.assert_allclose(r.tau, np.clip(gravity, -panda.limits.torque, panda.limits.torque), atol=1e-9)
-    elif field == "q":
-        damping = ctl.deployment.gains.kd[0] * np.diag(np.array(pin.crba(pm, data, q))) * qd
-        np.testing.assert_allclose(r.tau, gravity - damping, atol=1e-9)
+    np.testing.assert_allclose(r.tau, expected, atol=1e-9)
     # the controller goes on normally once the input is finite again
     r = ctl.step(q, qd, ref)
     assert "nonfinite_input" not in r.diagnostics.flags

@@ -19,11 +19,11 @@ import pytest
 from services.bus import close_session, open_session
 from services.cli.deploy import deploy_and_wait
 from services.cli.main import main as mrrctl
-from shared.simulation import named_trajectory, scenario_trajectories
 from shared.assembly import load_assembly
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, JointState
 from shared.model import build_model
+from shared.motion import named_trajectory, scenario_trajectories
 from shared.simulation import load_scenario, run
 from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, shipped_stack, wait_gone
 from waiting import Recorder, wait_for

@@ -14,7 +14,7 @@ import pytest
 
 from services import bus
 from services.compose import free_port
-from services.controller.loop import ControllerLoop
+from services.controller.loop import ControllerService
 from shared.assembly import load_assembly
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode
@@ -28,8 +28,8 @@ PLANT_WATCHDOG_PERIODS = 20  # the default (the Franka Control Interface's 20 lo
 # the controller's watchdog: 30 ms, so that a loaded machine's scheduling delays fit in the 50 ms limit
 CONTROLLER_WATCHDOG_PERIODS = 15
 DETECTION_LIMIT_S = 0.050  # the controller reports a lost plant within 50 ms of its last state
-ASSEMBLY = "paper-1"  # no module torque_rate: the settings' default (1000 N m/s) applies on both sides
-RATE_LIMIT = 1000.0  # N m/s, ControlSettings / PlantSpec default torque_rate_limit
+ASSEMBLY = "panda"  # its modules limit the torque rate (IMPROV modules give no rate limit)
+RATE_LIMIT = 1000.0  # N m/s, the Panda library's dtau_max on every joint (Franka's)
 
 
 def _deployment(dep_id: str) -> DeploymentMsg:
@@ -185,11 +185,11 @@ def test_config_api_killed_control_continues(stack, tmp_path):
 
 def test_failed_build_keeps_the_previous_deployment():
     """The controller keeps running the old deployment when the new one's build raises half-way
-    (the model builds, the controller design refuses) or its data is bad: a real ControllerLoop on a
+    (the model builds, the controller design refuses) or its data is bad: a real ControllerService on a
     real bus, with this test as the plant."""
     session = bus.open_session(port=free_port())
     keys = robot_keys("f-build")
-    loop = ControllerLoop(session, "f-build", "lockstep")
+    loop = ControllerService(session, "f-build", "lockstep")
     n = build_model(load_assembly(ASSEMBLY)).dof
     commands = Recorder(session, keys.command, TorqueCommand)
     seq = [0]
@@ -203,19 +203,19 @@ def test_failed_build_keeps_the_previous_deployment():
         good = _deployment("dep-good")
         loop.build(encode(good))
         assert answered("dep-good").deployment_id == "dep-good"
-        # disturbance_bound with 3 values for 4 joints: ControlSettings accepts it, make_deployment raises
+        # disturbance_bound with 3 values for 7 joints: ControlSettings accepts it, make_deployment raises
         half_way = DeploymentMsg("dep-half", good.assembly, {**good.settings, "disturbance_bound": [1.0, 1.0, 1.0]},
                                  good.plant, 0.0)
         bad_data = DeploymentMsg("dep-bad", {**good.assembly, "modules": "none"}, good.settings, good.plant, 0.0)
         for msg in (half_way, bad_data):
             loop.build(encode(msg))
-            assert loop._ready is None
             command = answered("dep-good")
-            assert loop.active.id == "dep-good" and command.deployment_id == "dep-good"
-        assert "deployment_rejected" in loop.diagnostics().flags
-        dropped = loop.s.dropped.get("deployment", 0)
+            assert loop.cycle.active.id == "dep-good" and command.deployment_id == "dep-good"
+        assert "deployment_rejected" in loop.cycle.diagnostics().flags
+        dropped = loop.cycle.dropped.get("deployment", 0)
         session.put(keys.state, encode(JointState(seq[0] + 1, 1.0, np.zeros(n), np.zeros(n), "dep-half")))
-        wait_for(lambda: loop.s.dropped.get("deployment", 0) == dropped + 1, "the refused deployment's state dropped")
+        wait_for(lambda: loop.cycle.dropped.get("deployment", 0) == dropped + 1,
+                 "the refused deployment's state dropped")
     finally:
         loop.stop.set()
         bus.close_session(session, commands.sub, *loop.entities())
@@ -226,7 +226,7 @@ def test_after_a_stall_the_controller_answers_the_newest_state_only():
     one is answered, the older ones are counted as skipped and the invalid one as invalid."""
     session = bus.open_session(port=free_port())
     keys = robot_keys("f-stall")
-    loop = ControllerLoop(session, "f-stall", "lockstep")
+    loop = ControllerService(session, "f-stall", "lockstep")
     n = build_model(load_assembly(ASSEMBLY)).dof
     commands = Recorder(session, keys.command, TorqueCommand)
 
@@ -237,7 +237,7 @@ def test_after_a_stall_the_controller_answers_the_newest_state_only():
         loop.build(encode(_deployment("dep-s")))
         session.put(keys.state, state(1))
         wait_for(lambda: commands.last(lambda c: c.seq == 1), "the command for state 1")
-        with loop._cycle_lock:  # a stalled cycle: the cycle thread takes state 2, then waits
+        with loop.lock:  # a stalled cycle: the cycle thread takes state 2, then waits
             session.put(keys.state, state(2))
             time.sleep(0.3)
             for data in (b"\xc1", state(3), state(4), state(5)):
@@ -246,7 +246,7 @@ def test_after_a_stall_the_controller_answers_the_newest_state_only():
         wait_for(lambda: commands.last(lambda c: c.seq == 5), "the command for state 5")
         time.sleep(0.1)
         assert sorted({c.seq for _, c in commands.timed()}) == [1, 2, 5]
-        assert loop.s.dropped == {"skipped": 2, "invalid": 1}
+        assert loop.cycle.dropped == {"skipped": 2, "invalid": 1}
     finally:
         loop.stop.set()
         bus.close_session(session, commands.sub, *loop.entities())

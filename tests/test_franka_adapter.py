@@ -192,7 +192,7 @@ def test_explicit_resume_leaves_the_safe_state(rig):
     assert rig.adapter.plant.mode == "safe" and not rig.io.torque_control
     rig.bus.session.put(rig.keys.resume, encode(ResumeRequest("checked the arm")))
     wait_for(lambda: rig.adapter.plant.mode == "waiting")
-    assert any("resumed by the operator (checked the arm)" in line for line in rig.log)
+    assert any("resumed from the safe state by the operator (checked the arm)" in line for line in rig.log)
     assert not rig.adapter.plant.resume()  # not in the safe state any more
     _command(rig, np.zeros(7), "panda-1")  # the same deployment again
     assert (rig.states.items[-1].deployment_id, rig.states.items[-1].status) == ("panda-1", "waiting")

@@ -6,7 +6,8 @@ import pytest
 
 from shared.assembly import load_assembly
 from shared.dynamics import pinocchio_model
-from shared.library import ModelErrorSpec, load_library, perturbed_library
+from shared.library import ModelErrorSpec, perturbed_library
+from shared.library_loader import load_library
 from shared.mjcf import mjcf_string
 from shared.model import build_model
 

@@ -15,8 +15,10 @@ import numpy as np
 import pytest
 
 from shared.assembly import load_assembly
-from shared.library import UncertaintySpec, load_library, make_library, map_nominals, rot_x
-from shared.model import INERTIA_ORDER, build_model
+from shared.inertia import INERTIA_ORDER
+from shared.library import UncertaintySpec, make_library, map_nominals, rot_x
+from shared.library_loader import load_library
+from shared.model import build_model
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality:UserWarning")
 

@@ -1,7 +1,7 @@
 """The config_api loses nothing: the SQLite schema migrates in place, a kill -9 in the middle of
 writes leaves a consistent database, and a config_api killed with SIGKILL while plant and controller
-run restores the active deployment, publishes it again and keeps its history and the stored
-uncertainty overrides (real processes on a private bus, a real SQLite file)."""
+run restores the active deployment, publishes it again with its stored design and keeps its history
+and the stored uncertainty overrides (real processes on a private bus, a real SQLite file)."""
 from __future__ import annotations
 
 import json
@@ -18,7 +18,7 @@ from services.cli.deploy import deploy_and_wait
 from services.config_api.store import MIGRATIONS, Store
 from shared.keys import robot_keys
 from shared.messages import DeploymentMsg, Diagnostics
-from stacks import ROOT, PrivateBus, free_port, shipped_stack, wait_gone
+from stacks import ROOT, PrivateBus, free_port, running_config_api, shipped_stack, wait_gone
 from waiting import Recorder, wait_for
 
 ROBOT = "persist"
@@ -41,16 +41,70 @@ def test_version_1_database_is_migrated_in_place(tmp_path):
                          "INSERT INTO deployments (id, assembly_id, status, settings, plant, created, activated, "
                          "requested_by) VALUES ('d1', 1, 'active', '{}', '{}', 11.0, 12.0, '127.0.0.1');")
     store = Store(path)
-    assert store.schema_version() == len(MIGRATIONS) == 2
+    assert store.schema_version() == len(MIGRATIONS) == 3
     row = store.deployment("d1")
-    assert (row.status, row.requested_by, row.uncertainty, row.client, row.activated) == \
-           ("active", "127.0.0.1", None, "", 12.0)
+    assert (row.status, row.requested_by, row.uncertainty, row.client, row.activated, row.design) == \
+           ("active", "127.0.0.1", None, "", 12.0, None)
     assert store.uncertainty("improv") is None
     store.set_uncertainty("improv", OVERRIDE, "alice")
     store.close()
     with sqlite3.connect(path) as db:
         assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
         assert db.execute("SELECT library, updated_by FROM uncertainty_overrides").fetchall() == [("improv", "alice")]
+
+
+def version_2_database(path) -> None:
+    """A database as the release before stored designs left it: no design column, an active
+    deployment of paper-2 (designed by the controller then) with the summary of that time."""
+    legacy_summary = {"dof": 6, "joint_names": [f"j{k}" for k in range(6)], "total_mass_kg": 10.0,
+                      "gains": {"kp": [1.0] * 6, "ki": [0.1] * 6, "kd": [0.5] * 6},
+                      "kappa_init": 20.0, "kappa_max": 40.0, "lambda_m_max": 2.0}
+    with sqlite3.connect(path) as db:
+        db.executescript(f"CREATE TABLE schema_version (version INTEGER NOT NULL); {MIGRATIONS[0]}; {MIGRATIONS[1]}; "
+                         "INSERT INTO schema_version VALUES (2);")
+        db.execute("INSERT INTO assemblies VALUES (1, 'paper-2', ?, 10.0)", (json.dumps(PAPER_2),))
+        db.execute("INSERT INTO deployments (id, assembly_id, status, summary, settings, plant, created, activated, "
+                   "requested_by, uncertainty, client) VALUES ('old', 1, 'active', ?, '{}', '{}', 11.0, 12.0, "
+                   "'alice', NULL, 'mrrctl deploy')", (json.dumps(legacy_summary),))
+        assert "design" not in {r[1] for r in db.execute("PRAGMA table_info(deployments)")}
+
+
+def test_version_2_database_gains_the_design_column_in_place(tmp_path):
+    path = tmp_path / "v2.sqlite3"
+    version_2_database(path)
+    store = Store(path)
+    assert store.schema_version() == 3
+    old = store.deployment("old")
+    assert (old.status, old.design, old.summary["dof"], old.client) == ("active", None, 6, "mrrctl deploy")
+    new = store.add_deployment(1, {}, {}, "bob")
+    store.mark_pending(new, {"dof": 6}, {"version": 1, "digest": "d" * 64})
+    assert store.deployment(new).design == {"version": 1, "digest": "d" * 64} and store.deployment("old").design is None
+    store.close()
+    with sqlite3.connect(path) as db:
+        assert "design" in {r[1] for r in db.execute("PRAGMA table_info(deployments)")}
+        assert db.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
+
+
+def test_the_service_opens_a_version_2_database_and_deploys_on_it(tmp_path):
+    path = tmp_path / "v2.sqlite3"
+    version_2_database(path)
+    with running_config_api(ROBOT, path, f"alice:{SECRET}\n") as (url, out):
+        state = httpx.get(f"{url}/deployment").json()
+        # the old active deployment is kept (republished without a design: its controller designs it)
+        assert state["active"]["id"] == "old" and state["active"]["summary"]["design_digest"] is None
+        assert httpx.get(f"{url}/health").json()["schema_version"] == 3
+        answer = httpx.post(f"{url}/assemblies", json=PAPER_2, headers={"Authorization": f"Bearer {SECRET}"},
+                            timeout=60)
+        assert answer.status_code == 202, answer.text
+        created = answer.json()
+        assert len(created["summary"]["design_digest"]) == 64
+        history = httpx.get(f"{url}/deployments").json()
+        assert [(d["id"], d["status"]) for d in history["deployments"]] == [(created["deployment_id"], "pending"),
+                                                                          ("old", "active")]
+    assert "Traceback" not in out.getvalue(), out.getvalue()[-3000:]
+    with sqlite3.connect(path) as db:
+        design = db.execute("SELECT design FROM deployments WHERE id = ?", (created["deployment_id"],)).fetchone()[0]
+    assert json.loads(design)["digest"] == created["summary"]["design_digest"]
 
 
 def test_history_and_interrupted_deployments(tmp_path):
@@ -106,7 +160,7 @@ def test_kill_9_while_writing_leaves_a_consistent_database(tmp_path):
     assert statuses.get("active", 0) <= 1 and statuses.get("computing", 0) + statuses.get("pending", 0) <= 1
     assert statuses["superseded"] >= assemblies - 2
     store = Store(path)  # and the service opens it again
-    assert store.schema_version() == 2 and store.history(1)[0].assembly_id == assemblies
+    assert store.schema_version() == 3 and store.history(1)[0].assembly_id == assemblies
     store.close()
 
 
@@ -133,7 +187,7 @@ def stacks(tmp_path):
         api.start()
         pids += api.pids
         yield {"bus": bus, "robot": robot, "api": api, "url": f"http://127.0.0.1:{port}", "pids": pids,
-               "out": (out, api_out)}
+               "out": (out, api_out), "db": tmp_path / "persist.sqlite3"}
     finally:
         api.stop()
         robot.stop()
@@ -176,6 +230,10 @@ def test_kill_9_of_the_config_api_restores_and_republishes_the_active_deployment
         republished = wait_for(lambda: deployments.items[marker:], timeout_s=10.0)
         assert [m.id for m in republished] == [second["id"]]
         assert republished[0].assembly["name"] == "paper-2-wide"
+        with sqlite3.connect(stacks["db"]) as db:  # the design as stored, not made again
+            stored = db.execute("SELECT design FROM deployments WHERE id = ?", (second["id"],)).fetchone()[0]
+        assert republished[0].design == json.loads(stored)
+        assert republished[0].design["digest"] == second["summary"]["design_digest"]
         state = httpx.get(f"{url}/deployment").json()
         assert state["active"]["id"] == second["id"] and state["active"]["status"] == "active"
         assert state["active"]["uncertainty"] == OVERRIDE

@@ -9,7 +9,8 @@ from shared.dynamics import TOOL_FRAME, gravity_torque, pinocchio_model
 from shared.errors import InputError
 from shared.library import ModelErrorSpec
 from shared.model import build_model
-from shared.plant import Plant, PlantSpec
+from shared.plant import Plant
+from shared.plant_spec import PlantSpec
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")
 

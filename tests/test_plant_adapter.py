@@ -1,6 +1,8 @@
 """The plant contract's command side (shared/safety.py, services/adapters/base.py,
 docs/plant-contract.md): the torque guard, command validity (seq echo, deployment id, joint
-count), the watchdog and its safe state, and the safe state's hold torque against MuJoCo's gravity."""
+count), the watchdogs (per published state, on a wall clock) and the safe state, restarts, and the
+safe state's hold torque against MuJoCo's gravity. tests/test_plant_contract.py runs the bus side
+against every plant."""
 from __future__ import annotations
 
 import math
@@ -9,7 +11,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from services.adapters.base import plant_deployment
+from dataclasses import replace
+
+from services.adapters.base import Accepted, plant_deployment
 from shared.safety import DEFAULT_WATCHDOG_PERIODS, HOLD_DAMPING_FRACTION, CommandGate, PlantDeployment, guard_torque
 from shared.assembly import load_assembly
 from shared.control import ControlSettings
@@ -161,16 +165,71 @@ def test_watchdog_periods_must_be_positive():
             CommandGate(bad)
 
 
-def test_plant_deployment_rebuilds_the_model_and_asks_the_adapter():
+def test_rate_limit_is_the_modules_own_and_unlimited_where_they_give_none(paper1):
+    """No fallback rate: IMPROV modules give no torque_rate, so only the torque limit applies."""
+    assert np.all(np.isinf(paper1.model.limits.torque_rate))
+    gate = CommandGate()
+    gate.deploy(paper1)
+    assert np.all(np.isinf(gate.max_step))
+    gate.state_published(1)
+    tau, _ = gate.offer(_cmd(1, [70.0, -70.0, 500.0, 0.0]))
+    np.testing.assert_array_equal(tau, [70.0, -70.0, 75.504, 0.0])
+
+
+def test_wall_clock_watchdog_needs_n_periods_and_the_minimum_time(paper1):
+    gate = CommandGate(watchdog_periods=20)  # 20 periods at 500 Hz: 40 ms
+    gate.deploy(paper1)
+    gate.state_published(1)
+    assert gate.wall_clock_watchdog(100.0) is None  # waiting: not armed
+    gate.offer(_cmd(1, np.zeros(4)), now=10.0)
+    assert gate.wall_clock_watchdog(10.04) is None
+    assert gate.wall_clock_watchdog(10.3, min_s=0.5) is None  # beyond 40 ms, not yet the minimum
+    assert gate.mode == "running"
+    reason = gate.wall_clock_watchdog(10.51, min_s=0.5)
+    assert "no valid command for 20 control periods (wall clock, 0.5 s)" == reason
+    assert gate.mode == "safe" and gate.trips == 1
+    assert gate.wall_clock_watchdog(20.0) is None  # already safe
+    gate.resume()
+    gate.state_published(2)
+    gate.offer(_cmd(2, np.zeros(4)), now=30.0)
+    assert gate.wall_clock_watchdog(30.041) is not None  # without a minimum: the 20 periods
+
+
+def test_restart_waits_from_zero_torque_and_refuses_the_old_robots_states(paper1):
+    gate = _running(paper1)
+    gate.state_published(2)
+    gate.offer(_cmd(2, [5.0, 5.0, 5.0, 5.0]))
+    rebuilt = replace(_deployment("paper-1", "p1-rebuilt"), restart=True, watchdog_periods=7)
+    gate.deploy(rebuilt)
+    assert gate.mode == "waiting" and gate.torque() is None and gate.watchdog_periods == 7
+    np.testing.assert_array_equal(gate.applied, np.zeros(4))
+    assert gate.offer(_cmd(2, np.zeros(4), "p1"))[1] == "deployment_id"  # no hand-over
+    assert gate.offer(_cmd(2, np.zeros(4), "p1-rebuilt"))[1] == "seq_repeated"  # the old robot's state
+    gate.state_published(3)
+    assert gate.offer(_cmd(3, np.zeros(4), "p1-rebuilt"))[1] is None
+    gate.deploy(_deployment("paper-1", "p1-default"))  # no watchdog of its own: the gate's default
+    assert gate.watchdog_periods == DEFAULT_WATCHDOG_PERIODS
+    with pytest.raises(InputError, match="watchdog_periods"):
+        gate.deploy(replace(paper1, watchdog_periods=0))
+
+
+def test_plant_deployment_builds_the_spec_once_and_asks_the_adapter():
     msg = DeploymentMsg("d1", load_assembly("paper-1").to_dict(), ControlSettings(rate_hz=250.0).to_dict())
     seen = []
-    d = plant_deployment(msg, lambda model, settings: seen.append((model.dof, settings.rate_hz)) or "ctx")
-    assert seen == [(4, 250.0)] and d.context == "ctx" and d.period_s == pytest.approx(1 / 250)
 
-    def refuse(model, settings):
+    def accept(spec):
+        seen.append((spec.id, spec.assembly.name, spec.model.dof, spec.settings.rate_hz, spec.plant))
+        return "ctx"
+    d = plant_deployment(msg, accept)
+    assert seen == [("d1", "paper-1", 4, 250.0, None)] and d.context == "ctx" and d.period_s == pytest.approx(1 / 250)
+    assert not d.restart and d.watchdog_periods is None
+    d = plant_deployment(msg, lambda spec: Accepted("sim", restart=True, watchdog_periods=5))
+    assert (d.context, d.restart, d.watchdog_periods) == ("sim", True, 5)
+
+    def refuse(spec):
         raise InputError("adapter", "not this robot")
     with pytest.raises(InputError, match="not this robot"):
         plant_deployment(msg, refuse)
     bad = DeploymentMsg("d2", {**load_assembly("paper-1").to_dict(), "library": "no-such-library"}, {})
     with pytest.raises(InputError):
-        plant_deployment(bad, lambda m, s: None)
+        plant_deployment(bad, lambda spec: None)

@@ -13,12 +13,12 @@ import pytest
 from services import bus
 from stacks import ROOT, SCENARIO, ServiceProcesses, free_port, scenario_deployment, stop_and_check
 from waiting import RECORDERS, TIMEOUT_S, Recorder, wait_for
-from shared.simulation import named_trajectory, scenario_trajectories
 from shared.assembly import load_assembly
 from shared.keys import robot_keys
 from shared.messages import (Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand,
                              TrajectoryRequest, encode)
 from shared.model import build_model
+from shared.motion import named_trajectory, scenario_trajectories
 from shared.simulation import run as simulate
 from shared.trajectory import rest_configuration
 

@@ -13,8 +13,9 @@ import pytest
 from services.cli import figures
 from services.cli.main import main
 from shared.errors import InputError
-from shared.simulation import (FIGURE_KINDS, SimulationResult, highpass, list_scenarios, load_scenario, metrics,
-                               run, run_scenario, scenario_from_dict)
+from shared.motion import list_scenarios
+from shared.simulation import (FIGURE_KINDS, SimulationResult, highpass, load_scenario, metrics, run, run_scenario,
+                               scenario_from_dict)
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")
 
@@ -152,9 +153,9 @@ def _synthetic(e, tau, rate=500.0, disturbance_start=math.inf, tuner_t=(), psd=(
     rho = np.zeros(k) if rho is None else rho
     return SimulationResult(
         assembly="synthetic", controller="robust", joint_names=tuple(f"j{i}" for i in range(n)), rate_hz=rate,
-        t=np.arange(k) / rate, q_true=np.zeros((k, n)), q_d=e, e=e, tau=tau, tau_robust=np.zeros((k, n)),
-        kappa_c=kappa, kappa_eff=np.maximum(kappa, 1 + rho), rho_norm=rho, saturated=np.zeros(k, bool),
-        tuner_t=np.asarray(tuner_t, float), psd_max=np.asarray(psd, float), psd_band=band, psd_cutoff_hz=cutoff,
+        delay_cycles=0, t=np.arange(k) / rate, q_true=np.zeros((k, n)), q_d=e, e=e, tau=tau,
+        tau_robust=np.zeros((k, n)), kappa_c=kappa, kappa_eff=np.maximum(kappa, 1 + rho), rho_norm=rho,
+        saturated=np.zeros(k, bool), rate_limited=np.zeros(k, bool), tuner_t=np.asarray(tuner_t, float), psd_max=np.asarray(psd, float), psd_band=band, psd_cutoff_hz=cutoff,
         disturbance_start_s=disturbance_start, wall_s=1.0)
 
 
@@ -309,12 +310,14 @@ def test_cli_paper_writes_a_report_with_every_claim(tmp_path, capsys):
     assert "## Claims" in report
     for number in range(1, 6):
         assert f"\n| {number} | " in report
+    assert "| delay 0 | delay 1 |" in report
     for name in ("paper-assemblies", "paper-payload-disturbance", "paper-alternative", "panda"):
-        assert f"### {name}" in report
+        assert f"### {name}, delay 0" in report and f"### {name}, delay 1" in report
+    assert "rate-limited" in report
     links = [line[line.index("(") + 1:-1] for line in report.splitlines() if line.startswith("![")]
     assert len(links) == 8 and all((tmp_path / link).is_file() for link in links)
     printed = capsys.readouterr().out
-    assert printed.count("claim ") == 5
+    assert printed.count("claim ") == 10 and printed.count("(delay 1)") == 5
 
 
 def test_paper_claims_are_computed_from_the_metrics():
@@ -325,7 +328,7 @@ def test_paper_claims_are_computed_from_the_metrics():
                 "torque_highfreq_rms_nm": 1.0, "rms_error_before_disturbance_rad": 0.02,
                 "rms_error_after_disturbance_rad": 0.02, "recovery_time_s": 1.0, "kappa_max": 80.0,
                 "kappa_final": 70.0, "psd_in_band_fraction": 0.8, "kappa_eff_min_margin": 0.5,
-                "kappa_floor_active_fraction": 0.0}
+                "kappa_floor_active_fraction": 0.0, "rate_limited_fraction": 0.0}
         return {"assembly": assembly, "controller": controller, **base, **m}
 
     good = {

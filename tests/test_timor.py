@@ -11,7 +11,8 @@ import pytest
 from shared.assembly import load_assembly
 from shared.dynamics import pinocchio_model
 from shared.errors import InputError
-from shared.library import LIBRARIES_ROOT, load_library
+from shared.library import LIBRARIES_ROOT
+from shared.library_loader import load_library
 from shared.model import build_model
 from shared.timor import from_timor_assembly, to_timor_assembly
 

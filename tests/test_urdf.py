@@ -16,7 +16,8 @@ from shared.assembly import assembly_from_dict, load_assembly
 from shared.dynamics import pinocchio_model
 from shared.errors import InputError
 from shared.model import build_model
-from shared.urdf import NAMESPACE, load_urdf, urdf_string, write_urdf
+from shared.urdf import load_urdf, urdf_string, write_urdf
+from shared.urdf_library import NAMESPACE
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality:UserWarning")
 

@@ -1,2 +1,3 @@
-"""Plants on the bus that are not the simulator: real robots behind their own interfaces
-(docs/plant-contract.md). ``base`` holds the part every plant shares."""
+"""The plants on the bus (docs/plant-contract.md): ``base`` holds the part every plant shares (the
+MuJoCo simulator of services.plant_sim too), ``ros2`` and ``franka`` put real robots behind their own
+interfaces on it."""

@@ -1,31 +1,34 @@
-"""The plant side of the bus contract (docs/plant-contract.md), shared by every plant.
+"""The plant side of the bus contract (docs/plant-contract.md), shared by every plant: the MuJoCo
+simulator (services.plant_sim), ROS 2 (ros2.py) and Franka (franka.py).
 
-``CommandGate`` is the per-cycle state of a plant's command input, without I/O: which commands are
-valid (seq echo, deployment id, joint count), the command watchdog and its safe state, and the
-torque guard (torque limits, torque-rate limit, a final finite / in-limit check).
+``CommandGate`` (shared.safety) is the per-cycle state of a plant's command input, without I/O: which
+commands are valid (seq echo, deployment id, joint count), the command watchdogs and the safe state,
+and the torque guard (torque limits, the modules' torque-rate limit, a final finite / in-limit check).
 ``PlantAdapter`` puts a gate on the bus: one Zenoh session (services.bus), JointState publishing
 with increasing seq, the deployment echo and the status, the TorqueCommand, DeploymentMsg and
-ResumeRequest subscriptions, and the ``alive("plant")`` liveliness token. A robot adapter adds only
-its robot's I/O.
+ResumeRequest subscriptions, refusal counts, and the ``alive("plant")`` liveliness token. A robot
+adapter adds only its robot's I/O and an ``accept(spec)`` hook for the deployments it can run.
 """
 from __future__ import annotations
 
+import json
 import sys
 import threading
+import time
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
 import zenoh
 
-from services.bus import Mailbox, close_session, follow_deployments, open_session
-from shared.assembly import assembly_from_dict
-from shared.control import ControlSettings
-from shared.dynamics import pinocchio_model
+from services.bus import Mailbox, close_session, follow_deployments, on_network_thread, open_session
+from services.runtime import LimitedLog
+from shared.deployment import DeploymentSpec, deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import DeploymentMsg, JointState, ResumeRequest, TorqueCommand, decode, encode
-from shared.model import RobotModel, build_model
 from shared.safety import DEFAULT_WATCHDOG_PERIODS, CommandGate, PlantDeployment
+from shared.safety import plant_deployment as deployment_of
 
 DEPLOYMENT_POLL_S = 0.2  # the deployment worker checks this often whether the adapter closed
 
@@ -34,46 +37,65 @@ def log_stderr(text: str) -> None:
     print(text, file=sys.stderr, flush=True)
 
 
-def plant_deployment(msg: DeploymentMsg, accept: Callable[[RobotModel, ControlSettings], Any]) -> PlantDeployment:
-    """Rebuild a deployment's model (as every receiver does) and ask the adapter whether it can run
-    it: ``accept`` returns the adapter's context or raises InputError saying why not."""
-    settings = ControlSettings.from_dict(msg.settings, f"deployment {msg.id!r} settings")
-    model = build_model(assembly_from_dict(msg.assembly))
-    torque = model.limits.torque
-    if not np.all(np.isfinite(torque)) or np.any(torque <= 0):
-        raise InputError(f"deployment {msg.id!r} model {model.name!r} limits.torque",
-                         "a plant needs a finite positive torque limit on every joint")
-    context = accept(model, settings)
-    return PlantDeployment(msg.id, model, 1.0 / settings.rate_hz, pinocchio_model(model), context)
+@dataclass(frozen=True)
+class Accepted:
+    """What ``accept`` may answer instead of a bare context: the context, whether the robot starts
+    afresh with this deployment (``restart``: a simulator rebuilt at rest, no hand-over from the
+    previous deployment) and the deployment's own watchdog (periods; None: the adapter's)."""
+
+    context: Any = None
+    restart: bool = False
+    watchdog_periods: int | None = None
+
+
+def plant_deployment(msg: DeploymentMsg, accept: Callable[[DeploymentSpec], Any]) -> PlantDeployment:
+    """The deployment ``msg`` as a plant runs it: parsed and its model built once
+    (``shared.deployment.deployment_spec``), then ``accept(spec)`` says whether this robot can run it:
+    it returns the adapter's context (or an ``Accepted``) or raises InputError saying why not."""
+    spec = deployment_spec(msg)
+    answer = accept(spec)
+    if not isinstance(answer, Accepted):
+        answer = Accepted(answer)
+    return deployment_of(spec, answer.context, restart=answer.restart, watchdog_periods=answer.watchdog_periods)
 
 
 class PlantAdapter:
-    """One plant on the bus. The robot side calls ``publish_state`` once per control period, then
-    applies ``torque()`` (or gets each valid command at once through ``on_torque(tau, context)``, on
-    a Zenoh thread) and, in the safe state, brakes or holds (``hold_torque``).
+    """One plant on the bus. The robot side calls ``publish_state`` once per control period (or
+    ``republish`` to send the latest state again), then applies ``torque()`` (or gets each valid
+    command at once through ``on_torque(tau, context)``, on the Zenoh thread that received it, with
+    ``lock`` held) and, in the safe state, brakes or holds (``hold_torque``).
 
-    ``accept(model, settings)`` decides whether this robot can run a deployment (raise InputError
-    with the reason, or return a context kept with the deployment). Deployments are rebuilt on a
-    worker thread; a refused one is logged and the plant keeps its current one.
+    ``accept(spec: DeploymentSpec)`` decides whether this robot can run a deployment (raise InputError
+    with the reason, or return a context kept with the deployment, or an ``Accepted``). Deployments are
+    built on a worker thread; a refused one is logged and the plant keeps its current one.
+
+    ``lock`` (reentrant) guards the gate and the latest state; a robot side holding it across a
+    read-step-publish sees no deployment switch, resume or command in between.
     """
 
-    def __init__(self, robot: str, *, accept: Callable[[RobotModel, ControlSettings], Any] | None = None,
+    def __init__(self, robot: str, *, accept: Callable[[DeploymentSpec], Any] | None = None,
                  on_torque: Callable[[np.ndarray, Any], None] | None = None,
                  watchdog_periods: int = DEFAULT_WATCHDOG_PERIODS, limit_rate: bool = True,
                  zenoh_config=None, zenoh_port: int | None = None, log: Callable[[str], None] = log_stderr):
         self.keys = robot_keys(robot)
         self.gate = CommandGate(watchdog_periods, limit_rate)
-        self._accept = accept or (lambda model, settings: None)
+        self._accept = accept or (lambda spec: None)
         self._on_torque = on_torque
         self._log = log
-        self._lock = threading.Lock()
+        self._log_refusal = LimitedLog(log)  # hostile deployments must not flood the log
+        self.lock = threading.RLock()
         self._seq = 0
+        self._last: JointState | None = None  # the latest state published, and its encoding
+        self._last_bytes = b""
+        self.last_publish = 0.0  # monotonic time of the latest (re)publication
         self._reported: set[str] = set()  # kinds of problem logged once already
+        self._logged_drops: dict[str, int] = {}
         self._closed = threading.Event()
         self.session = open_session(zenoh_config, zenoh_port)
         k = self.keys
         self._state_pub = self.session.declare_publisher(k.state, express=True, priority=zenoh.Priority.REAL_TIME)
-        self._command_sub = self.session.declare_subscriber(k.command, self._command_arrived)
+        # commands are checked (and, with on_torque, applied) on the receiving thread: no hand-off
+        self._command_sub = self.session.declare_subscriber(k.command, on_network_thread(self._command_arrived))
         self._resume_sub = self.session.declare_subscriber(k.resume, self._resume_arrived)
         self._deployments = Mailbox()
         self._deployment_subs = follow_deployments(self.session, k, self._deployments)
@@ -91,60 +113,117 @@ class PlantAdapter:
             raise InputError("plant state", f"q and qd must be vectors of one length, got {q.shape} and {qd.shape}")
         if not (np.all(np.isfinite(q)) and np.all(np.isfinite(qd)) and np.isfinite(time_s)):
             raise InputError("plant state", "q, qd and time must be finite")
-        with self._lock:
+        with self.lock:
             dof = self.gate.dof
             if dof is not None and q.shape != (dof,):
                 raise InputError("plant state", f"{q.size} joints, the deployment {self.gate.deployment.id!r} "
                                                 f"has {dof}")
             self._seq += 1
-            seq = self._seq
-            tripped = self.gate.state_published(seq)
-            echo, status = self.gate.echo_id, self.gate.status
-        self._state_pub.put(encode(JointState(seq, float(time_s), q, qd, echo, status)))
-        if tripped:
-            self._log(f"plant {self.keys.robot}: safe state: {tripped}; resumes on a fresh deployment "
-                      "or `mrrctl resume`")
-        return seq
+            tripped = self.gate.state_published(self._seq)
+            self._last = JointState(self._seq, float(time_s), q, qd, self.gate.echo_id, self.gate.status)
+            self._send(encode(self._last))  # under the lock: the states go out in seq order
+            if tripped:
+                self._log_trip(tripped)
+            return self._seq
+
+    def republish(self) -> int | None:
+        """Send the latest state again (same seq, q, qd and time: not a control period) with the
+        current deployment echo and status; for late joiners, lost samples, a relabel or a resume.
+        Its seq, or None if there is none of the current deployment's joint count."""
+        with self.lock:
+            s = self._last
+            if s is None or (self.gate.dof is not None and s.q.size != self.gate.dof):
+                return None
+            if self.state_outdated:
+                self._last = replace(s, deployment_id=self.gate.echo_id, status=self.gate.status)
+                self._last_bytes = b""
+            self._send(self._last_bytes or encode(self._last))
+            return self._last.seq
+
+    @property
+    def last_state(self) -> JointState | None:
+        """The latest state published (or re-published)."""
+        with self.lock:
+            return self._last
+
+    @property
+    def state_outdated(self) -> bool:
+        """The latest state published carries another deployment echo or status than the plant's now."""
+        with self.lock:
+            s = self._last
+            return s is not None and (s.deployment_id, s.status) != (self.gate.echo_id, self.gate.status)
 
     def torque(self) -> np.ndarray | None:
-        with self._lock:
+        with self.lock:
             return self.gate.torque()
 
     def hold_torque(self, q, qd) -> np.ndarray:
-        with self._lock:
+        with self.lock:
             return self.gate.hold_torque(q, qd)
+
+    def wall_clock_watchdog(self, min_s: float = 0.0, now: float | None = None) -> str | None:
+        """The gate's wall-clock watchdog at ``now`` (default: time.monotonic(), the clock commands
+        are stamped with); logs and returns the trip reason if it fires."""
+        with self.lock:
+            tripped = self.gate.wall_clock_watchdog(time.monotonic() if now is None else now, min_s)
+            if tripped:
+                self._log_trip(tripped)
+            return tripped
 
     def resume(self, reason: str = "") -> bool:
         """The operator's explicit resume (also a ResumeRequest on the bus): safe state -> waiting."""
-        with self._lock:
+        with self.lock:
             resumed = self.gate.resume()
         if resumed:
-            self._log(f"plant {self.keys.robot}: resumed by the operator ({reason or 'no reason given'})")
+            self._log(f"plant {self.keys.robot}: resumed from the safe state by the operator "
+                      f"({reason or 'no reason given'})")
         return resumed
+
+    def deploy(self, msg: DeploymentMsg) -> PlantDeployment | None:
+        """Run ``msg`` (what the worker does with every deployment received): None if it is the one
+        running already (no resume: that needs a new id); InputError if it cannot be run."""
+        with self.lock:
+            current = self.gate.deployment
+            if current is not None and current.id == msg.id:
+                return None
+        deployment = plant_deployment(msg, self._accept)  # the model build: outside the lock
+        with self.lock:
+            self.gate.deploy(deployment)
+        self._log(f"plant {self.keys.robot}: deployment {deployment.id!r} accepted "
+                  f"({deployment.model.dof} joints, {1.0 / deployment.period_s:g} Hz)")
+        return deployment
 
     @property
     def mode(self) -> str:
-        with self._lock:
+        with self.lock:
             return self.gate.mode
 
     @property
     def deployment(self) -> PlantDeployment | None:
-        with self._lock:
+        with self.lock:
             return self.gate.deployment
 
     def status(self) -> dict:
-        with self._lock:
+        with self.lock:
             g = self.gate
             return {"mode": g.mode, "deployment_id": g.deployment.id if g.deployment else "", "seq": self._seq,
                     "dropped": dict(g.dropped), "trips": g.trips, "trip_reason": g.trip_reason}
 
     def report(self, kind: str, text: str) -> None:
         """Log ``text`` the first time a problem of this ``kind`` occurs."""
-        with self._lock:
+        with self.lock:
             first = kind not in self._reported
             self._reported.add(kind)
         if first:
             self._log(f"plant {self.keys.robot}: {text}")
+
+    def log_dropped(self) -> None:
+        """Log the refused-command counts by reason (JSON) if they changed since the last call."""
+        with self.lock:
+            dropped = dict(self.gate.dropped)
+        if dropped != self._logged_drops:
+            self._logged_drops = dropped
+            self._log(f"plant {self.keys.robot}: refused commands: {json.dumps(dropped, sort_keys=True)}")
 
     def close(self, *entities) -> None:
         """Undeclare the adapter's own ``entities`` (its subscribers first) and this plant's, and close
@@ -154,21 +233,30 @@ class PlantAdapter:
                       self._token, self._state_pub)
 
     # --- bus side -----------------------------------------------------------------------------
+    def _send(self, data: bytes) -> None:
+        self._last_bytes = data
+        self._state_pub.put(data)
+        self.last_publish = time.monotonic()
+
+    def _log_trip(self, reason: str) -> None:
+        self._log(f"plant {self.keys.robot}: safe state: {reason}; resumes on a fresh deployment "
+                  "or `mrrctl resume`")
+
     def _command_arrived(self, sample: zenoh.Sample) -> None:
+        now = time.monotonic()
         try:
             cmd = decode(sample.payload.to_bytes(), TorqueCommand)
         except InputError as e:
-            with self._lock:
+            with self.lock:
                 self.gate.reject("invalid")
             self.report("invalid", f"command refused: {e}")
             return
-        with self._lock:
-            tau, reason = self.gate.offer(cmd)
-            context = self.gate.deployment.context if self.gate.deployment else None
+        with self.lock:
+            tau, reason = self.gate.offer(cmd, now)
+            if reason is None and self._on_torque is not None:
+                self._on_torque(tau, self.gate.deployment.context)
         if reason is not None:
             self.report(reason, f"command seq {cmd.seq} refused: {reason} (later ones are only counted)")
-        elif self._on_torque is not None:
-            self._on_torque(tau, context)
 
     def _resume_arrived(self, sample: zenoh.Sample) -> None:
         try:
@@ -185,16 +273,8 @@ class PlantAdapter:
             if data is None:
                 continue
             try:
-                msg = decode(data, DeploymentMsg)
-                with self._lock:
-                    current = self.gate.deployment
-                    if current is not None and current.id == msg.id:
-                        continue  # the one running, received again (no resume: that needs a new id)
-                deployment = plant_deployment(msg, self._accept)
+                self.deploy(decode(data, DeploymentMsg))
             except InputError as e:
-                self._log(f"plant {self.keys.robot}: deployment refused: {e}")
-                continue
-            with self._lock:
-                self.gate.deploy(deployment)
-            self._log(f"plant {self.keys.robot}: deployment {deployment.id!r} accepted "
-                      f"({deployment.model.dof} joints, {1.0 / deployment.period_s:g} Hz)")
+                current = self.deployment
+                self._log_refusal(e.where, f"plant {self.keys.robot}: deployment refused, keeping "
+                                           f"{current.id if current else ''!r}: {e}")

@@ -25,9 +25,8 @@ import numpy as np
 import pylibfranka
 
 from services.bus import end_process, service_main, stop_on_signals
-from shared.control import ControlSettings
+from shared.deployment import DeploymentSpec
 from shared.errors import InputError
-from shared.model import RobotModel
 
 from .base import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
 
@@ -107,7 +106,8 @@ def franka_torque(tau: np.ndarray, gravity: np.ndarray, last_desired: np.ndarray
     return sent
 
 
-def accept_franka(model: RobotModel, settings: ControlSettings) -> None:
+def accept_franka(spec: DeploymentSpec) -> None:
+    model, settings = spec.model, spec.settings
     if model.dof != FRANKA_DOF:
         raise InputError(f"franka: assembly {model.name!r}", f"has {model.dof} joints, a Franka arm {FRANKA_DOF}")
     if settings.rate_hz != FRANKA_RATE_HZ:

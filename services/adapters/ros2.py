@@ -23,9 +23,8 @@ import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 from services.bus import end_process, service_main, stop_on_signals
-from shared.control import ControlSettings
+from shared.deployment import DeploymentSpec
 from shared.errors import InputError
-from shared.model import RobotModel
 
 from .base import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
 
@@ -182,8 +181,8 @@ class Ros2Adapter:
     def close(self) -> None:
         self.plant.close(self._state_sub, self._command_pub)
 
-    def _accept(self, model: RobotModel, settings: ControlSettings) -> RosJoints:
-        return ros_joints(self.joint_map.resolve(model.joint_names), self.command_joints)
+    def _accept(self, spec: DeploymentSpec) -> RosJoints:
+        return ros_joints(self.joint_map.resolve(spec.model.joint_names), self.command_joints)
 
     def _joints(self) -> RosJoints | None:
         deployment = self.plant.deployment
@@ -239,8 +238,8 @@ def run(args) -> int:
     stop = threading.Event()
     stop_on_signals(stop)
     try:
-        while not stop.wait(0.5):
-            pass
+        while not stop.wait(1.0):
+            adapter.plant.log_dropped()
     finally:
         status = adapter.plant.status()
         adapter.close()

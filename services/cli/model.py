@@ -14,9 +14,11 @@ import numpy as np
 from shared.assembly import load_assembly
 from shared.dynamics import gravity_torque, mass_matrix, pinocchio_model
 from shared.errors import InputError
-from shared.library import FRICTION_MODELS, ModelErrorSpec, load_library, perturbed_library
+from shared.inertia import INERTIA_ORDER
+from shared.library import FRICTION_MODELS, ModelErrorSpec, perturbed_library
+from shared.library_loader import load_library
 from shared.mjcf import mjcf_string
-from shared.model import INERTIA_ORDER, RobotModel, build_model
+from shared.model import RobotModel, build_model
 from shared.urdf import urdf_string
 
 STANDARD_PARAMETER_NAMES = ("m", "mcx", "mcy", "mcz") + tuple(f"I{'xyz'[i]}{'xyz'[j]}" for i, j in INERTIA_ORDER)

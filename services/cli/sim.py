@@ -8,12 +8,14 @@ import sys
 from pathlib import Path
 
 from shared.errors import InputError
-from shared.simulation import Scenario, SimulationResult, list_scenarios, load_scenario, metrics, run_scenario
+from shared.motion import list_scenarios
+from shared.simulation import MAX_DELAY_CYCLES, Scenario, SimulationResult, load_scenario, metrics, run_scenario
 
 TABLE_COLUMNS = (("rms_error_rad", "RMS ‖e‖ rad"), ("max_error_rad", "max ‖e‖ rad"),
                  ("rms_error_after_disturbance_rad", "RMS after dist."), ("torque_rms_nm", "RMS τ N m"),
                  ("torque_highfreq_rms_nm", "HF RMS τ N m"), ("kappa_final", "κ_C final"),
-                 ("psd_in_band_fraction", "PSD in band"), ("realtime_factor", "realtime ×"))
+                 ("psd_in_band_fraction", "PSD in band"), ("rate_limited_fraction", "rate-limited"),
+                 ("realtime_factor", "realtime ×"))
 
 
 def add_parser(subparsers) -> None:
@@ -24,6 +26,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("scenario", metavar="NAME", help="scenario name (deploy/scenarios/NAME.json) or JSON path")
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
     p.add_argument("--seed", type=int, metavar="N", help="seed of the model error, sensor noise and Monte Carlo")
+    p.add_argument("--delay-cycles", type=int, default=0, metavar="K",
+                   help="apply each command K control periods after its state (default 0, as the paper "
+                        "simulated; on the bus a command arrives up to one period late)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--out", type=Path, metavar="DIR", help="also write the scenario's PNG figures here")
     p.add_argument("--record", type=Path, metavar="OUT.mcap",
@@ -52,13 +57,17 @@ def check_arguments(args) -> None:
         raise InputError("--seed", f"must not be negative, got {args.seed}")
 
 
-def simulate(scenario: Scenario, args, progress=None) -> tuple[list[SimulationResult], list[Path]]:
-    results = run_scenario(scenario, duration_s=args.duration, seed=args.seed, progress=progress)
-    figures = []
-    if args.out is not None:
+def simulate(scenario: Scenario, args, progress=None, delay_cycles: int | None = None,
+             figures: bool = True) -> tuple[list[SimulationResult], list[Path]]:
+    """The scenario's runs (``delay_cycles`` defaults to the arguments'), and their figures in
+    ``args.out`` if it is given and ``figures`` is true."""
+    delay = args.delay_cycles if delay_cycles is None else delay_cycles
+    results = run_scenario(scenario, duration_s=args.duration, seed=args.seed, delay_cycles=delay, progress=progress)
+    written = []
+    if args.out is not None and figures:
         from .figures import write_figures  # matplotlib only when figures are asked for
-        figures = write_figures(scenario, results, args.out)
-    return results, figures
+        written = write_figures(scenario, results, args.out)
+    return results, written
 
 
 def _cell(v) -> str:
@@ -76,6 +85,8 @@ def table(records: list[dict]) -> str:
 
 def run(args) -> int:
     check_arguments(args)
+    if not 0 <= args.delay_cycles <= MAX_DELAY_CYCLES:
+        raise InputError("--delay-cycles", f"must be in 0..{MAX_DELAY_CYCLES}, got {args.delay_cycles}")
     if args.record is not None and (args.record.suffix != ".mcap" or not args.record.parent.is_dir()):
         raise InputError("--record", f"{str(args.record)!r} must end in .mcap, in an existing directory")
     scenario = load_scenario(args.scenario)
@@ -87,6 +98,7 @@ def run(args) -> int:
     duration = scenario.duration_s if args.duration is None else args.duration
     if args.json:
         print(json.dumps({"scenario": scenario.name, "duration_s": duration, "seed": args.seed,
+                          "delay_cycles": args.delay_cycles,
                           "runs": records, "figures": [str(p) for p in figures],
                           "recording": None if args.record is None else str(args.record)}))
     else:

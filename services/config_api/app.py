@@ -7,6 +7,7 @@ body-size limit (413) refused it. Changes (POST, PUT, DELETE) need the bearer to
 from __future__ import annotations
 
 from dataclasses import asdict
+from dataclasses import fields as dataclass_fields
 from functools import lru_cache
 from typing import Annotated
 
@@ -17,7 +18,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from shared.errors import InputError
-from shared.library import _natural, load_library
+from shared.library import natural_key
+from shared.library_loader import load_library
 
 from .auth import Tokens, requester
 from .deployer import Deployer, check_library, shipped_library_names
@@ -47,7 +49,8 @@ def not_found(where: str, reason: str) -> HTTPException:
 def deployment_out(deployer: Deployer, row: DeploymentRow | None) -> DeploymentOut | None:
     if row is None:
         return None
-    return DeploymentOut(assembly_name=deployer.store.assembly(row.assembly_id).name, **asdict(row))
+    fields = {f.name: getattr(row, f.name) for f in dataclass_fields(row) if f.name != "design"}  # stays small
+    return DeploymentOut(assembly_name=deployer.store.assembly(row.assembly_id).name, **fields)
 
 
 @lru_cache(maxsize=1)
@@ -57,7 +60,7 @@ def shipped_libraries() -> tuple[LibraryInfo, ...]:
         library = load_library(name)
         libraries.append(LibraryInfo(name=name, modules=[
             ModuleInfo(id=m.id, name=m.name, dof=len(m.joints))
-            for m in sorted(library.modules.values(), key=lambda m: _natural(m.id))]))
+            for m in sorted(library.modules.values(), key=lambda m: natural_key(m.id))]))
     return tuple(libraries)
 
 
@@ -107,7 +110,7 @@ def get_deployments(limit: Annotated[int, Query(ge=1, le=1000)] = 50,
 
 @deployments.get("/deployments/{deployment_id}", response_model=DeploymentOut, responses=NOT_FOUND)
 def get_one_deployment(deployment_id: Annotated[str, Path(max_length=64)], deployer: Deployer = Depends(get_deployer)):
-    row = deployer.store.deployment(deployment_id)
+    row = deployer.store.deployment(deployment_id, with_design=False)
     if row is None:
         raise not_found("deployment_id", f"no deployment {deployment_id!r}")
     return deployment_out(deployer, row)

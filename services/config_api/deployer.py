@@ -1,6 +1,10 @@
-"""What the config_api does, apart from HTTP: validate an assembly with the real model builder, store
-it, compute its deployment off the event loop, publish it, and follow the controller's diagnostics
-to know when it runs. One deployment request is handled at a time."""
+"""What the config_api does, apart from HTTP: validate a request as every receiver reads a deployment
+(``shared.deployment.deployment_spec``), store it, make its controller design once off the event loop
+(``designed``: the Monte Carlo gains), store the design and publish the deployment with it, and follow
+the controller's diagnostics to know when it runs. One deployment request is handled at a time.
+
+After a restart the stored design is published again as it was (no new Monte Carlo); a stored
+deployment whose design no longer matches its inputs (the library's files changed) is failed."""
 from __future__ import annotations
 
 import asyncio
@@ -10,14 +14,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.simulation import move_to, named_trajectory, scenario_trajectories
 from shared.assembly import assembly_from_dict
-from shared.control import ControlSettings, Deployment, make_deployment
+from shared.control import Deployment
+from shared.deployment import DeploymentSpec, build_deployment, deployment_spec, designed
 from shared.errors import InputError
-from shared.library import LIBRARIES_ROOT, load_library, with_uncertainty
+from shared.library import LIBRARIES_ROOT, with_uncertainty
+from shared.library_loader import load_library
 from shared.messages import DeploymentMsg, Diagnostics, TrajectoryRequest
-from shared.model import RobotModel, model_for
-from shared.plant import PlantSpec
+from shared.model import RobotModel
+from shared.motion import move_to, named_trajectory, scenario_trajectories
 from shared.trajectory import rest_configuration
 
 from .bus_link import BusLink
@@ -25,6 +30,7 @@ from .schemas import AssemblyIn, TrajectoryIn
 from .store import DeploymentRow, Store, UncertaintyRow
 
 _LIBRARY_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
+_DRAFT = "request"  # the id of a request's message while it is checked, before it is stored
 
 
 @dataclass(frozen=True, eq=False)
@@ -35,13 +41,15 @@ class Built:
     model: RobotModel
 
 
-def summary(deployment: Deployment) -> dict:
+def summary(deployment: Deployment, design: dict) -> dict:
+    """What GET /deployment shows of a deployment: small (the design's Monte Carlo curve stays out)."""
     model, gains = deployment.model, deployment.gains
     mass = model.mass
     return {"dof": model.dof, "joint_names": list(model.joint_names), "total_mass_kg": model.total_mass,
             "link_mass_kg": {"nominal": mass.nominal.tolist(), "lo": mass.box.lo.tolist(), "hi": mass.box.hi.tolist()},
             "gains": {"kp": gains.kp.tolist(), "ki": gains.ki.tolist(), "kd": gains.kd.tolist()},
-            "kappa_init": gains.kappa_init, "kappa_max": gains.kappa_max, "lambda_m_max": gains.lambda_m_max}
+            "kappa_init": gains.kappa_init, "kappa_max": gains.kappa_max, "lambda_m_max": gains.lambda_m_max,
+            "design_digest": design["digest"]}
 
 
 def shipped_library_names() -> list[str]:
@@ -54,21 +62,23 @@ def check_library(name: str, where: str = "assembly.library") -> None:
         raise InputError(where, f"{name!r} is not a library under deploy/libraries; known: {shipped_library_names()}")
 
 
-def plant_dict(plant: dict | None, settings: ControlSettings) -> dict:
-    """The plant spec the deployment carries ({}: the plant's own); a simulated plant runs at the
-    control rate, so a different ``rate_hz`` is refused."""
-    plant = dict(plant or {})
-    spec = PlantSpec.from_dict(plant)
-    if "rate_hz" in plant and spec.rate_hz != settings.rate_hz:
-        raise InputError("plant.rate_hz", f"{spec.rate_hz} Hz differs from the control rate settings.rate_hz = "
-                                          f"{settings.rate_hz} Hz")
-    return plant
+def checked(msg: DeploymentMsg) -> DeploymentSpec:
+    """``deployment_spec(msg)`` of a request's draft message: the same checks as every receiver's,
+    the InputError naming the field of the request (``settings.rate_hz``, not ``deployment 'request'
+    settings.rate_hz``)."""
+    try:
+        return deployment_spec(msg)
+    except InputError as e:
+        prefix = f"deployment {msg.id!r} "
+        if e.where.startswith(prefix):
+            raise InputError(e.where[len(prefix):], e.reason) from None
+        raise
 
 
-def model_of(body: dict, uncertainty: dict | None = None) -> RobotModel:
-    """The model of an assembly of a shipped library, bounded by ``uncertainty`` if given."""
-    check_library(body.get("library", ""))
-    return model_for(assembly_from_dict(body), uncertainty)
+def design_for(msg: DeploymentMsg) -> tuple[Deployment, dict]:
+    """The deployment and the design of the message to publish, parsed as its receivers will parse
+    it; InputError if it cannot be designed."""
+    return designed(deployment_spec(msg))
 
 
 class Deployer:
@@ -86,15 +96,20 @@ class Deployer:
 
     def _restore(self) -> None:
         """After a restart (or a crash): fail what was being computed, rebuild the active and the
-        pending deployment as they were built, publish the newest."""
+        pending deployment from their stored inputs and design (checked against its digest as the
+        controller checks it, no new Monte Carlo), publish the newest as it was published."""
         self.store.fail_interrupted()
         for status in ("active", "pending"):
             row = self.store.with_status(status)
             if row is None:
                 continue
             try:
-                built = Built(row, model_of(self.store.assembly(row.assembly_id).body, row.uncertainty))
-            except InputError as e:  # the library changed under a stored assembly
+                check_library(self.store.assembly(row.assembly_id).body.get("library", ""))
+                spec = deployment_spec(self.message(row))
+                if row.design is not None:  # its digest checked as the controller checks it, no Monte
+                    build_deployment(spec)  # Carlo (a row stored before designs were: its controller designs it)
+                built = Built(row, spec.model)
+            except InputError as e:  # the library changed under a stored assembly or design
                 self.store.mark_failed(row.id, f"cannot be rebuilt after a restart: {e}")
                 continue
             if status == "active":
@@ -108,31 +123,34 @@ class Deployer:
     def message(self, row: DeploymentRow) -> DeploymentMsg:
         body = self.store.assembly(row.assembly_id).body
         return DeploymentMsg(id=row.id, assembly=assembly_from_dict(body).to_dict(), settings=row.settings,
-                             plant=row.plant, created=row.created, uncertainty=row.uncertainty)
+                             plant=row.plant, created=row.created, uncertainty=row.uncertainty, design=row.design)
 
     async def deploy(self, request: AssemblyIn, requested_by: str, client: str = "") -> tuple[int, DeploymentRow]:
-        """Validate, store, compute, publish. A bad assembly, settings or plant spec: InputError,
-        nothing stored, nothing changed; a controller design that fails (make_deployment's
-        InputError): stored as failed, InputError, nothing changed on the bus."""
+        """Validate, store, design, publish. A bad assembly, settings or plant spec: InputError, nothing
+        stored, nothing changed; a controller design that fails (InputError): stored as failed,
+        InputError, nothing changed on the bus."""
         body = request.assembly_dict()
         check_library(body["library"])
         override = self.store.uncertainty(body["library"])
         uncertainty = None if override is None else override.spec
-        model = await asyncio.to_thread(model_of, body, uncertainty)
-        settings = ControlSettings.from_dict(request.settings or {}, "settings")
-        plant = plant_dict(request.plant, settings)
+        plant = dict(request.plant or {})  # {}: the plant's own spec
+        draft = DeploymentMsg(id=_DRAFT, assembly=body, settings=dict(request.settings or {}), plant=plant,
+                              uncertainty=uncertainty)
+        spec = await asyncio.to_thread(checked, draft)
         async with self._lock:
-            assembly_id, deployment_id = self.store.add_request(body["name"], body, settings.to_dict(), plant,
+            assembly_id, deployment_id = self.store.add_request(body["name"], body, spec.settings.to_dict(), plant,
                                                                 requested_by, uncertainty, client)
-            try:
-                deployment = await asyncio.to_thread(make_deployment, model, settings, deployment_id)
-            except InputError as e:
-                self.store.mark_failed(deployment_id, str(e))
+            try:  # the message as it will be published, designed once for every receiver
+                deployment, design = await asyncio.to_thread(
+                    design_for, self.message(self.store.deployment(deployment_id)))
+            except Exception as e:  # InputError (422), or a numerical failure of the design (500)
+                self.store.mark_failed(deployment_id, str(e) if isinstance(e, InputError) else
+                                       f"the design failed: {type(e).__name__}: {e}")
                 raise
             with self._state_lock:
-                self.store.mark_pending(deployment_id, summary(deployment))
+                self.store.mark_pending(deployment_id, summary(deployment, design), design)
                 row = self.store.deployment(deployment_id)
-                self._pending = Built(row, model)
+                self._pending = Built(row, deployment.model)
             self.link.publish_deployment(self.message(row))
             return assembly_id, row
 
@@ -205,6 +223,6 @@ class Deployer:
         return self.store.set_uncertainty(library, spec, updated_by)
 
     def state(self) -> tuple[DeploymentRow | None, DeploymentRow | None]:
-        """(the active deployment, the newest one) as stored."""
-        return self.store.with_status("active"), self.store.latest()
+        """(the active deployment, the newest one) as stored, without their designs."""
+        return self.store.with_status("active", with_design=False), self.store.latest(with_design=False)
 

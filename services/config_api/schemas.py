@@ -45,7 +45,7 @@ class AssemblyIn(BaseModel):
     gravity: list[float] | None = Field(None, description="m/s^2; default: the library's")
     description: str | None = None
     settings: Overrides | None = Field(None, description="ControlSettings fields (shared/control.py)")
-    plant: Overrides | None = Field(None, description="PlantSpec fields (shared/plant.py) for a simulated plant")
+    plant: Overrides | None = Field(None, description="PlantSpec fields (shared/plant_spec.py) for a simulated plant")
 
     def assembly_dict(self) -> dict:
         """The assembly JSON proper, as ``shared.assembly.assembly_from_dict`` reads it."""
@@ -76,6 +76,9 @@ class DeploymentSummary(BaseModel):
     kappa_init: float
     kappa_max: float
     lambda_m_max: float = Field(description="largest inertia-matrix eigenvalue found by the Monte Carlo (eq. 24)")
+    design_digest: str | None = Field(None, description="sha256 of every input of the controller design (assembly, "
+                                                        "settings, uncertainty, the library's files) it was made "
+                                                        "from and shipped with; null: stored before designs were")
 
 
 class AssemblyCreated(BaseModel):

@@ -1,8 +1,8 @@
 """The config_api's SQLite store: assemblies, deployments and their status, with schema migrations.
 
 Durable against kill -9: WAL journal, every change in one transaction, ``synchronous = FULL``.
-A deployment goes ``computing`` (make_deployment running) -> ``pending`` (published, waiting for the
-controller to report it running) -> ``active``; or ``failed``. The active one becomes ``superseded``
+A deployment goes ``computing`` (its design being made) -> ``pending`` (published with its design,
+waiting for the controller to report it running) -> ``active``; or ``failed``. The active one becomes ``superseded``
 when a newer one is confirmed; a pending one that a newer request overtakes is superseded too; one
 left ``computing`` by a crash is marked failed on the next start (``fail_interrupted``).
 """
@@ -53,7 +53,14 @@ MIGRATIONS = (
         updated_by TEXT NOT NULL
     );
     """,
+    # the controller design made once (shared.deployment.design_of), JSON; NULL for older deployments
+    """
+    ALTER TABLE deployments ADD COLUMN design TEXT;
+    """,
 )
+# every column of a deployment but its design (up to a few MB): what lists and summaries read
+_ROW = ("id, assembly_id, status, error, summary, settings, plant, created, activated, requested_by, uncertainty, "
+        "client")
 
 
 @dataclass(frozen=True)
@@ -78,6 +85,8 @@ class DeploymentRow:
     requested_by: str  # the name of the bearer token, or "local"
     uncertainty: dict | None = None  # the library's uncertainty override it was built with (None: the shipped one)
     client: str = ""  # what the client says it is (X-Requested-By), unauthenticated
+    design: dict | None = None  # the design published with it (shared.deployment.design_of); None: made before
+    #                             designs were stored, not designed yet, or not read (``with_design=False``)
 
 
 @dataclass(frozen=True)
@@ -177,12 +186,13 @@ class Store:
                                    "stopped while computing it' WHERE status = 'computing'")
             return cur.rowcount
 
-    def mark_pending(self, deployment_id: str, summary: dict) -> None:
-        """Published: supersede any older deployment still waiting, then wait for the controller."""
+    def mark_pending(self, deployment_id: str, summary: dict, design: dict | None = None) -> None:
+        """Designed, about to be published: supersede any older deployment still waiting, store its
+        summary and design, then wait for the controller."""
         with self._lock, self._transaction():
             self._db.execute("UPDATE deployments SET status = 'superseded' WHERE status = 'pending'")
-            self._db.execute("UPDATE deployments SET status = 'pending', summary = ? WHERE id = ?",
-                             (json.dumps(summary), deployment_id))
+            self._db.execute("UPDATE deployments SET status = 'pending', summary = ?, design = ? WHERE id = ?",
+                             (json.dumps(summary), None if design is None else json.dumps(design), deployment_id))
 
     def mark_failed(self, deployment_id: str, error: str) -> None:
         with self._lock:
@@ -201,31 +211,32 @@ class Store:
                              (time.time(), deployment_id))
             return True
 
-    def deployment(self, deployment_id: str) -> DeploymentRow | None:
-        return self._one("SELECT * FROM deployments WHERE id = ?", (deployment_id,))
+    # The lookups read the design only when asked (``with_design``): answers over HTTP never carry it.
+    def deployment(self, deployment_id: str, with_design: bool = True) -> DeploymentRow | None:
+        return self._one("SELECT {} FROM deployments WHERE id = ?", (deployment_id,), with_design)
 
-    def with_status(self, status: str) -> DeploymentRow | None:
+    def with_status(self, status: str, with_design: bool = True) -> DeploymentRow | None:
         """The newest deployment with this status."""
-        return self._one("SELECT * FROM deployments WHERE status = ? ORDER BY created DESC, rowid DESC LIMIT 1",
-                         (status,))
+        return self._one("SELECT {} FROM deployments WHERE status = ? ORDER BY created DESC, rowid DESC LIMIT 1",
+                         (status,), with_design)
 
-    def latest(self) -> DeploymentRow | None:
-        return self._one("SELECT * FROM deployments ORDER BY created DESC, rowid DESC LIMIT 1", ())
+    def latest(self, with_design: bool = True) -> DeploymentRow | None:
+        return self._one("SELECT {} FROM deployments ORDER BY created DESC, rowid DESC LIMIT 1", (), with_design)
 
     def history(self, limit: int, offset: int = 0) -> list[DeploymentRow]:
-        """Deployments, newest first."""
+        """Deployments, newest first, without their designs."""
         with self._lock:
-            rows = self._db.execute("SELECT * FROM deployments ORDER BY created DESC, rowid DESC LIMIT ? OFFSET ?",
-                                    (limit, offset)).fetchall()
+            rows = self._db.execute(f"SELECT {_ROW} FROM deployments ORDER BY created DESC, rowid DESC LIMIT ? "
+                                    "OFFSET ?", (limit, offset)).fetchall()
         return [_deployment_row(r) for r in rows]
 
     def count(self) -> int:
         with self._lock:
             return int(self._db.execute("SELECT COUNT(*) FROM deployments").fetchone()[0])
 
-    def _one(self, sql: str, params: tuple) -> DeploymentRow | None:
+    def _one(self, sql: str, params: tuple, with_design: bool) -> DeploymentRow | None:
         with self._lock:
-            row = self._db.execute(sql, params).fetchone()
+            row = self._db.execute(sql.format(f"{_ROW}, design" if with_design else _ROW), params).fetchone()
         return None if row is None else _deployment_row(row)
 
     # --- uncertainty overrides per library -------------------------------------------------
@@ -264,4 +275,5 @@ def _deployment_row(row: sqlite3.Row) -> DeploymentRow:
         summary=None if row["summary"] is None else json.loads(row["summary"]),
         settings=json.loads(row["settings"]), plant=json.loads(row["plant"]), created=row["created"],
         activated=row["activated"], requested_by=row["requested_by"],
-        uncertainty=None if row["uncertainty"] is None else json.loads(row["uncertainty"]), client=row["client"])
+        uncertainty=None if row["uncertainty"] is None else json.loads(row["uncertainty"]), client=row["client"],
+        design=json.loads(row["design"]) if "design" in row.keys() and row["design"] is not None else None)

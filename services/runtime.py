@@ -1,0 +1,41 @@
+"""What every service process shares at run time: the latency tuning of a control service's
+process and a rate-limited log for refusals of bus input."""
+from __future__ import annotations
+
+import gc
+import math
+import sys
+import threading
+import time
+
+# the GIL hand-off interval of a service process (Python's default 5 ms): the cycle thread waiting for
+# the GIL held by another thread (diagnostics, deployment builder) waits at most this long
+SWITCH_INTERVAL_S = 0.0002
+
+
+def tune_for_latency() -> None:
+    """A control service's process: short GIL hand-offs, and everything allocated so far (modules,
+    models, built deployments) moved out of the garbage collector's sight, so that full collections
+    stay short. Called at start and after each deployment build."""
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    gc.freeze()
+
+
+class LimitedLog:
+    """Logs each kind of refusal at most once per ``every_s`` (with how many were not logged):
+    hostile input on the bus must not flood the log."""
+
+    def __init__(self, write, every_s: float = 1.0):
+        self._write, self._every = write, every_s
+        self._lock = threading.Lock()
+        self._last: dict[str, float] = {}
+        self._quiet: dict[str, int] = {}
+
+    def __call__(self, kind: str, message: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(kind, -math.inf) < self._every:
+                self._quiet[kind] = self._quiet.get(kind, 0) + 1
+                return
+            self._last[kind], quiet = now, self._quiet.pop(kind, 0)
+        self._write(message + (f" ({quiet} more not logged)" if quiet else ""))

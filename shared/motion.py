@@ -1,0 +1,75 @@
+"""Motion the robot is asked for outside a simulation: the shipped scenario files' trajectories
+by name (what the controller service follows and config_api validates), and slowed-down
+rest-to-rest moves. Nothing here needs the simulated plant (no MuJoCo)."""
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .errors import InputError
+from .model import Limits, RobotModel
+from .trajectory import PointToPoint, trajectory_from_dict
+
+SCENARIOS_ROOT = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
+# "paper" names the trajectory of the first shipped scenario that runs the active assembly, else this one
+PAPER_DEFAULT_SCENARIO = "paper-assemblies"
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenario files
+# ---------------------------------------------------------------------------------------------
+def resolve_scenario(ref: str | Path) -> Path:
+    """A path, or the name of a shipped scenario (``panda`` -> deploy/scenarios/panda.json)."""
+    p = Path(ref)
+    if p.exists() or p.suffix == ".json" or "/" in str(ref):
+        return p
+    return SCENARIOS_ROOT / f"{ref}.json"
+
+
+def list_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENARIOS_ROOT.glob("*.json"))
+
+
+# ---------------------------------------------------------------------------------------------
+# Named trajectories and moves
+# ---------------------------------------------------------------------------------------------
+def scenario_trajectories() -> dict[str, tuple[list, dict]]:
+    """Scenario name -> (its assembly names, its trajectory spec), for every shipped scenario."""
+    named = {}
+    for name in list_scenarios():
+        try:
+            data = json.loads(resolve_scenario(name).read_text())
+            named[name] = (list(data.get("assemblies", [])), dict(data["trajectory"]))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            warnings.warn(f"scenario {name!r} has no readable trajectory, skipped: {e}", stacklevel=2)
+    return named
+
+
+def named_trajectory(name: str, model: RobotModel, q0: np.ndarray, named: dict):
+    """The trajectory of scenario ``name`` started at ``q0`` (eq. 32's q(t0)), within the limits."""
+    if name == "paper":
+        name = next((n for n, (assemblies, _) in named.items() if model.name in assemblies), PAPER_DEFAULT_SCENARIO)
+    if name not in named:
+        raise InputError("trajectory.name", f"unknown trajectory {name!r}; known: {['paper', *named]}")
+    spec = dict(named[name][1])
+    spec[{"point_to_point": "q_start", "hold": "q"}.get(spec.get("kind"), "q0")] = [float(x) for x in q0]
+    return trajectory_from_dict(spec, model, f"trajectory {name!r}")
+
+
+def move_to(q_start: np.ndarray, target, limits: Limits, duration_s: float | None) -> PointToPoint:
+    """A rest-to-rest quintic to ``target``; slowed down (a lower fraction of the velocity and
+    acceleration limits) to last at least ``duration_s``."""
+    move = PointToPoint(q_start, target, limits)
+    if duration_s is None or move.duration >= duration_s:
+        return move
+    lo, hi = 0.0, move.fraction  # the duration decreases with the fraction: bisect for duration_s
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if PointToPoint(q_start, target, limits, mid).duration >= duration_s:
+            lo = mid
+        else:
+            hi = mid
+    return PointToPoint(q_start, target, limits, lo) if lo > 0 else move
