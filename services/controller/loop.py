@@ -139,12 +139,11 @@ class ControllerService:
 
     def _watch_states(self) -> None:
         while not self.stop.is_set():
-            with self.lock:
+            with self.lock:  # published under the lock: no later diagnostics (without the flag) overtakes it
                 tripped, wait = self.cycle.check_watchdog(time.perf_counter())
-                diagnostics = encode(self.cycle.diagnostics()) if tripped else None
+                if tripped:
+                    self._diagnostics_pub.put(encode(self.cycle.diagnostics()))
                 self._log_notes()
-            if diagnostics is not None:
-                self._diagnostics_pub.put(diagnostics)
             self.stop.wait(wait)
 
     def _on_trajectory(self, sample) -> None:
@@ -179,9 +178,8 @@ class ControllerService:
             next_tick += period
             with self.lock:
                 self.cycle.switch()  # also when no state arrives (e.g. idle before the plant)
-                diagnostics = encode(self.cycle.diagnostics())
+                self._diagnostics_pub.put(encode(self.cycle.diagnostics()))
                 self._log_notes()
-            self._diagnostics_pub.put(diagnostics)
         for t in threads:
             t.join(1.0)
 
