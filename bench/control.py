@@ -1,6 +1,9 @@
 """Control benchmark: robust controller step time, rho bound cost / tightness / soundness,
 deployment (init) time and the lambda_M Monte Carlo convergence (paper Fig. 3), per assembly.
 
+Every timing has an anchor measured in the same run on the same states: Pinocchio's own rnea +
+computeJointTorqueRegressor + crba (``pinocchio_anchor_us_p50``), and the step's ratio to it.
+
 States are "realistic random-ish": the paper's eq. 32 reference (sin^2 per joint, the frequencies
 of Sec. V, amplitudes half of what the limits allow) sampled at the control rate, the measured
 state off the reference by a seeded 2 mrad tracking error and sigma_qd velocity noise. Timings run
@@ -84,8 +87,15 @@ def _true_models(assembly, count: int, seed: int):
         yield build_model(assembly, perturbed_library(library, spec, seed + k))
 
 
-def _containment(assembly, model, bounds: dict, q, qd, y, seed: int) -> dict:
-    """(true robot, state) pairs where some |w_ID,i| (eq. 10, d = 0) exceeds rho_i (eq. 13)."""
+def _containment(assembly, model, bounds: dict, q, qd, y, seed: int, delta: float = 0.0) -> dict:
+    """(true robot, state) pairs where some |w_ID,i| (eq. 10, d = 0) exceeds rho_i (eq. 13). With
+    ``delta``: the true velocity drawn uniformly within +-delta of the measured one (half the
+    states measured within delta of a reversal), in the friction term (the bound's noise term)."""
+    rng = np.random.default_rng(seed + 7)
+    if delta:
+        qd = qd.copy()
+        near = rng.random(qd.shape) < 0.5
+        qd[near] = rng.uniform(-delta, delta, int(near.sum()))  # around a reversal
     pm0 = pinocchio_model(model)
     data0 = pm0.createData()
     nominal = np.array([pin.rnea(pm0, data0, q[k], qd[k], y[k]) + friction_torque(model, qd[k])
@@ -95,7 +105,8 @@ def _containment(assembly, model, bounds: dict, q, qd, y, seed: int) -> dict:
     for true in _true_models(assembly, PARAMETER_DRAWS, seed):
         pm = pinocchio_model(true)
         data = pm.createData()
-        w = np.abs(np.array([pin.rnea(pm, data, q[k], qd[k], y[k]) + friction_torque(true, qd[k])
+        qd_true = qd + rng.uniform(-delta, delta, qd.shape) if delta else qd
+        w = np.abs(np.array([pin.rnea(pm, data, q[k], qd[k], y[k]) + friction_torque(true, qd_true[k])
                              for k in range(len(q))]) - nominal)
         for name in bounds:
             violations[name] += int(np.any(w > rho[name], axis=1).sum())
@@ -114,12 +125,26 @@ def bench_assembly(name: str, steps: int, states: int, seed: int) -> dict:
     rng = np.random.default_rng(seed)
     q, qd, ref, y = _states(model, deployment, steps + WARMUP, rng)
     ctl = make_controller(deployment)
-    bounds = {"exact": deployment.bound, "ianea": make_bound(model, "ianea", deployment.disturbance)}
+    delta = settings.velocity_noise_sigmas * settings.sigma_qd
+    bounds = {"exact": deployment.bound, "ianea": make_bound(model, "ianea", deployment.disturbance, delta)}
+    exact = bounds["exact"]
+    pm = pinocchio_model(model)
+    data = pm.createData()
+
+    def anchor(k):
+        pin.rnea(pm, data, q[k], qd[k], y[k])
+        pin.computeJointTorqueRegressor(pm, data, q[k], qd[k], y[k])
+        pin.crba(pm, data, q[k])
+
     gc.disable()
     try:
+        anchor_ns = _timed(anchor, steps + WARMUP)
         step_ns = _timed(lambda k: ctl.step(q[k], qd[k], Reference(ref.q[k], ref.qd[k], ref.qdd[k])),
                          steps + WARMUP)
         bound_ns = {m: _timed(lambda k, b=b: b.rho(q[k], qd[k], y[k]), steps + WARMUP) for m, b in bounds.items()}
+        hot_ns = _timed(lambda k: exact.nominal_and_rho(q[k], qd[k], y[k]), steps + WARMUP)
+        regressor_term_ns = _timed(lambda k: exact.regressor_error(qd[k], y[k]), steps + WARMUP)
+        anchor_after_ns = _timed(anchor, steps + WARMUP)
     finally:
         gc.enable()
     pick = rng.choice(steps + WARMUP, size=min(states, steps + WARMUP), replace=False)
@@ -131,13 +156,20 @@ def bench_assembly(name: str, steps: int, states: int, seed: int) -> dict:
     curves = {str(s): np.maximum.accumulate(inertia_eigenvalue_samples(model, max(CURVE_COUNTS), s))
               for s in CURVE_SEEDS}
     g = deployment.gains
+    anchor_us = _us(np.concatenate([anchor_ns, anchor_after_ns]), 50)
     return {
         "dof": model.dof,
+        "pinocchio_anchor_us_p50": anchor_us,
+        "pinocchio_anchor_before_after_us_p50": [_us(anchor_ns, 50), _us(anchor_after_ns, 50)],
         "step_us_p50": _us(step_ns, 50), "step_us_p99": _us(step_ns, 99),
+        "step_over_anchor": round(_us(step_ns, 50) / anchor_us, 2),
         "bound_exact_us_p50": _us(bound_ns["exact"], 50), "bound_exact_us_p99": _us(bound_ns["exact"], 99),
+        "bound_exact_hot_path_us_p50": _us(hot_ns, 50),
+        "regressor_term_us_p50": _us(regressor_term_ns, 50),
         "bound_ianea_us_p50": _us(bound_ns["ianea"], 50),
         "ianea_over_exact_median": round(float(np.median(ratios)), 4),
         "containment_violations": _containment(assembly, model, bounds, qs, qds, ys, seed),
+        "containment_violations_velocity_noise": _containment(assembly, model, bounds, qs, qds, ys, seed, delta),
         "samples": len(pick) * PARAMETER_DRAWS,
         "init_ms": round(float(np.median(init_ns)) / 1e6, 2), "init_ms_max": round(max(init_ns) / 1e6, 2),
         "gains": {"kd": round(float(g.kd[0]), 4), "kp": round(float(g.kp[0]), 4), "ki": round(float(g.ki[0]), 4),

@@ -84,6 +84,10 @@ class StallProbe:
         """Whether a stall of ``at_least_s`` or more ended within ``window_s`` before monotonic time ``t``."""
         return any(t - window_s <= end <= t and gap >= at_least_s for end, gap, _ in self.stalls)
 
+    def worst_within(self, t0: float, t1: float) -> float:
+        """The longest stall (s) recorded that overlaps the monotonic interval [t0, t1]; 0 if none."""
+        return max((gap for end, gap, _ in self.stalls if end >= t0 and end - gap <= t1), default=0.0)
+
     def summary(self, limit_s: float) -> dict:
         """The stalls seen, and how many reached ``limit_s`` (e.g. a watchdog's time)."""
         gaps = [gap for _, gap, _ in self.stalls]

@@ -3,20 +3,30 @@
 # CLOCK (realtime, or lockstep with --lockstep), API_PORT (--port), DB (--db). MRRCTL_ZENOH_CONFIG and
 # MRRCTL_ZENOH_PORT, if set, reach every service through the environment; so do MRRCTL_TOKEN and
 # MRRCTL_TOKEN_FILE, the config_api's bearer token (`mrrctl up` creates ~/.config/mrrctl/token first).
+# CONTROL (networked, or co-located with --co-located): where the control cycle runs; co-located, the
+# plant runs it in its own process and `mrrctl up` leaves the controller service out.
 # The plant and the controller each keep to a CPU of their own (cpuset; MRRCTL_PLANT_CPUS and
 # MRRCTL_CONTROLLER_CPUS change them, "" lets a service run anywhere): on a 2-core machine this
 # halves the controller's missed cycles (`mrrctl bench loop`), as its caches stay warm between cycles.
 # Both also run under SCHED_FIFO (rt_priority; MRRCTL_RT_PRIORITY, 0 turns it off), so that an API
 # request or a deployment being computed does not delay a cycle; without the permission to (root,
 # CAP_SYS_NICE or `ulimit -r`) the launcher says so and runs them under the normal scheduler.
+# A service that fails (exits with a code other than 0, or is killed) is restarted after a backoff of
+# 0.5 s, doubled for each further restart within a minute; more than 5 restarts in a minute stop the
+# stack (`mrrctl up` exits with code 1). A restarted controller finds its plant in the safe stop
+# (`mrrctl resume`); a restarted plant or config_api needs nothing (README, "Supervised restarts").
 services:
   plant:
-    command: ["${PYTHON}", "-m", "services.plant_sim", "--robot", "${ROBOT}", "--clock", "${CLOCK:-realtime}"]
+    command: ["${PYTHON}", "-m", "services.plant_sim", "--robot", "${ROBOT}", "--clock", "${CLOCK:-realtime}",
+              "--control", "${CONTROL:-networked}"]
     environment:
       PYTHONUNBUFFERED: "1"
     ready:
       liveliness: "mrrctl/${ROBOT}/alive/plant"
       timeout_s: 60
+    restart: on-failure
+    restart_backoff_s: 0.5
+    restart_limit_per_minute: 5
     stop_signal: SIGINT
     cpuset: "${MRRCTL_PLANT_CPUS:-0}"
     rt_priority: "${MRRCTL_RT_PRIORITY:-50}"
@@ -28,6 +38,9 @@ services:
     ready:
       liveliness: "mrrctl/${ROBOT}/alive/controller"
       timeout_s: 60
+    restart: on-failure
+    restart_backoff_s: 0.5
+    restart_limit_per_minute: 5
     stop_signal: SIGINT
     cpuset: "${MRRCTL_CONTROLLER_CPUS:-1}"
     rt_priority: "${MRRCTL_RT_PRIORITY:-50}"
@@ -41,4 +54,7 @@ services:
     ready:
       http: "http://127.0.0.1:${API_PORT:-8000}/health"
       timeout_s: 60
+    restart: on-failure
+    restart_backoff_s: 0.5
+    restart_limit_per_minute: 5
     stop_signal: SIGINT

@@ -146,19 +146,24 @@ def fetch_into(session: zenoh.Session, key: str, box: Mailbox, timeout_s: float 
     session.get(key, on_reply, timeout=timeout_s)
 
 
-def follow_deployments(session: zenoh.Session, keys, box: Mailbox) -> tuple:
-    """A service's deployment input: published deployments land in ``box``, and so does the
-    current one, which config_api answers queries for, each time its liveliness token appears
-    (already there at our start, or reachable later, e.g. once the peers have meshed). Returns
-    the subscribers to keep (and undeclare at close)."""
-    published = session.declare_subscriber(keys.deployment, lambda sample: box.put(sample.payload.to_bytes()))
+def follow_latest(session: zenoh.Session, key: str, publisher_alive: str, box) -> tuple:
+    """What is published on ``key`` lands in ``box`` (anything with ``put(bytes)``), and so does the
+    current value, which the publisher answers queries for, each time its liveliness token
+    ``publisher_alive`` appears (already there at our start, or reachable later, e.g. once the peers
+    have meshed). Returns the subscribers to keep (and undeclare at close)."""
+    published = session.declare_subscriber(key, lambda sample: box.put(sample.payload.to_bytes()))
 
     def on_liveliness(sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
-            fetch_into(session, keys.deployment, box)
+            fetch_into(session, key, box)
 
-    appeared = session.liveliness().declare_subscriber(keys.alive("config_api"), on_liveliness, history=True)
+    appeared = session.liveliness().declare_subscriber(publisher_alive, on_liveliness, history=True)
     return published, appeared
+
+
+def follow_deployments(session: zenoh.Session, keys, box: Mailbox) -> tuple:
+    """A service's deployment input (``follow_latest``): config_api publishes them and answers queries."""
+    return follow_latest(session, keys.deployment, keys.alive("config_api"), box)
 
 
 def stop_on_signals(stop: threading.Event) -> None:

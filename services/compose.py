@@ -12,7 +12,13 @@ The file follows docker compose's shape, for processes instead of containers::
           http: URL                     #   GET answers 2xx
           liveliness: KEYEXPR           #   a Zenoh liveliness token is declared
           timeout_s: 60
-        restart: "no" | on-failure[:N]  # default "no": the stack stops when a service dies
+        restart: "no" | on-failure      # default "no": the stack stops when a service dies; on-failure:
+                                        #   one that exits with a code other than 0 (or a signal) is
+                                        #   started again after a backoff, and the stack stops only when
+                                        #   it fails more than restart_limit_per_minute times in 60 s
+        restart_backoff_s: 0.5          # the delay before its first restart, doubled for each further
+                                        #   restart within the last 60 s (0.5, 1, 2, 4 ... s)
+        restart_limit_per_minute: 5     # restarts it may have within any 60 s
         stop_signal: SIGTERM | SIGINT   # sent first on stop; SIGKILL after stop_grace_s
         stop_grace_s: 5
         cpuset: "1"                     # CPUs it may run on ("0-3", "0,2"); "" or absent: any.
@@ -47,7 +53,11 @@ from shared.errors import InputError
 READY_KINDS = ("log", "http", "liveliness")
 _VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 _SERVICE_KEYS = {"command", "environment", "depends_on", "ready", "restart", "stop_signal", "stop_grace_s", "cpuset",
-                "rt_priority"}
+                "rt_priority", "restart_backoff_s", "restart_limit_per_minute"}
+_RESTART_KEYS = ("restart_backoff_s", "restart_limit_per_minute")  # only with restart: on-failure
+RESTART_WINDOW_S = 60.0  # restart_limit_per_minute counts the restarts within this window
+MAX_RESTART_BACKOFF_S = 60.0
+MAX_RESTARTS_PER_MINUTE = 100
 _CPU_RANGE = re.compile(r"(\d+)(?:-(\d+))?")
 MAX_CPU = 4095  # the highest CPU number a cpuset may name
 MAX_RT_PRIORITY = 99  # SCHED_FIFO priorities are 1..99 on Linux
@@ -68,7 +78,9 @@ class ServiceSpec:
     environment: dict
     depends_on: tuple[str, ...] = ()
     ready: Ready | None = None
-    max_restarts: int = 0  # restart: "no" -> 0, on-failure -> 3, on-failure:N -> N
+    restart: bool = False  # restart: on-failure
+    restart_backoff_s: float = 0.5
+    restart_limit_per_minute: int = 5
     stop_signal: int = signal.SIGTERM
     stop_grace_s: float = 5.0
     cpuset: frozenset[int] = frozenset()  # empty: any CPU
@@ -158,11 +170,7 @@ def _service(name: str, data, variables: dict, where: str) -> ServiceSpec:
             except re.error as e:
                 raise InputError(f"{w}.log", f"not a regular expression: {e}") from None
         ready = Ready(kinds[0], target, float(timeout))
-    restart = str(data.get("restart", "no"))
-    m = re.fullmatch(r"no|on-failure(?::(\d+))?", restart)
-    if m is None:
-        raise InputError(f"{where}.restart", f"must be 'no' or 'on-failure[:N]', got {restart!r}")
-    max_restarts = 0 if restart == "no" else int(m.group(1) or 3)
+    restart = _restart_policy(data, where)
     stop_name = str(data.get("stop_signal", "SIGTERM"))
     if stop_name not in ("SIGTERM", "SIGINT"):
         raise InputError(f"{where}.stop_signal", f"must be SIGTERM or SIGINT, got {stop_name!r}")
@@ -170,9 +178,31 @@ def _service(name: str, data, variables: dict, where: str) -> ServiceSpec:
     if isinstance(grace, bool) or not isinstance(grace, (int, float)) or not grace > 0:
         raise InputError(f"{where}.stop_grace_s", f"must be a positive number of seconds, got {grace!r}")
     cpuset = _cpuset(substitute(str(data.get("cpuset", "")), variables, f"{where}.cpuset"), f"{where}.cpuset")
-    return ServiceSpec(name, command, env, depends, ready, max_restarts, getattr(signal, stop_name), float(grace),
+    return ServiceSpec(name, command, env, depends, ready, *restart, getattr(signal, stop_name), float(grace),
                        cpuset, _rt_priority(substitute(str(data.get("rt_priority", "0")), variables,
                                                        f"{where}.rt_priority"), f"{where}.rt_priority"))
+
+
+def _restart_policy(data: dict, where: str) -> tuple[bool, float, int]:
+    """(restart on failure, first backoff in s, restarts allowed within a minute) of a service."""
+    restart = str(data.get("restart", "no"))
+    if restart not in ("no", "on-failure"):
+        raise InputError(f"{where}.restart", f"must be 'no' or 'on-failure' (restart_limit_per_minute bounds the "
+                                             f"restarts), got {restart!r}")
+    if restart == "no":
+        given = [k for k in _RESTART_KEYS if k in data]
+        if given:
+            raise InputError(f"{where}.{given[0]}", "applies only with restart: on-failure")
+        return False, ServiceSpec.restart_backoff_s, ServiceSpec.restart_limit_per_minute
+    backoff = data.get("restart_backoff_s", ServiceSpec.restart_backoff_s)
+    if isinstance(backoff, bool) or not isinstance(backoff, (int, float)) or not 0 < backoff <= MAX_RESTART_BACKOFF_S:
+        raise InputError(f"{where}.restart_backoff_s", f"must be a number of seconds in (0, {MAX_RESTART_BACKOFF_S:g}], "
+                                                       f"got {backoff!r}")
+    limit = data.get("restart_limit_per_minute", ServiceSpec.restart_limit_per_minute)
+    if type(limit) is not int or not 1 <= limit <= MAX_RESTARTS_PER_MINUTE:
+        raise InputError(f"{where}.restart_limit_per_minute", f"must be an integer in 1..{MAX_RESTARTS_PER_MINUTE}, "
+                                                              f"got {limit!r}")
+    return True, float(backoff), limit
 
 
 def load_compose(path: str | Path, variables: dict) -> tuple[ServiceSpec, ...]:
@@ -258,7 +288,9 @@ class _Running:
     """One service's process, its output reader and its readiness."""
 
     def __init__(self, spec: ServiceSpec, prefix: str, out: TextIO, out_lock: threading.Lock, env: dict):
-        self.spec, self.restarts = spec, 0
+        self.spec = spec
+        self.restart_times: list[float] = []  # time.monotonic() of its restarts within the last minute
+        self.restart_at: float | None = None  # when its pending restart is due (its backoff)
         self._prefix, self._out, self._out_lock, self._env = prefix, out, out_lock, env
         self.matched = threading.Event()  # its output matched the log ready check
         self.ready = False
@@ -334,6 +366,13 @@ class _Running:
     def _join_reader(self) -> None:
         if self._reader is not None:
             self._reader.join(2.0)
+
+
+def _signal_name(number: int) -> str:
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return f"signal {number}"
 
 
 def _signal_group(p: subprocess.Popen, sig: int) -> None:
@@ -418,20 +457,48 @@ class Stack:
             stop.wait(0.05)
 
     def supervise(self, stop: threading.Event) -> int:
-        """Watch the services until ``stop`` is set (-> 0) or one dies beyond its restart policy (-> 1)."""
+        """Watch the services until ``stop`` is set (-> 0): a failed one with ``restart: on-failure`` is
+        started again after its backoff (each restart said, and when it is ready again); -> 1 (said,
+        naming it) when one dies without that policy or beyond its restart limit, or is not ready again
+        in time."""
         while not stop.wait(0.1):
             for r in self.services:
-                code = r.exit_code()
-                if code is None:
-                    continue
-                if code != 0 and r.restarts < r.spec.max_restarts:
-                    r.restarts += 1
-                    self.say(f"{r.spec.name} exited with code {code}; restart {r.restarts} of {r.spec.max_restarts}")
-                    r.start()
-                    continue
-                self.say(f"{r.spec.name} exited with code {code}; stopping the stack")
-                return 1
+                problem = self._watch(r, time.monotonic())
+                if problem is not None:
+                    self.say(f"{problem}; stopping the stack")
+                    return 1
         return 0
+
+    def _watch(self, r: _Running, now: float) -> str | None:
+        """One look at one service: restart it when due; what ends the stack, if anything."""
+        spec = r.spec
+        if r.restart_at is not None:
+            if now >= r.restart_at:
+                r.restart_at = None
+                self.say(f"restarting {spec.name}: {' '.join(spec.command)}")
+                r.start()
+            return None
+        code = r.exit_code()
+        if code is None:
+            if not r.ready and self._is_ready(r):
+                r.ready = True
+                self.say(f"{spec.name} is ready again ({now - r.started:.1f} s after its restart)")
+            elif not r.ready and now - r.started > spec.ready.timeout_s:
+                return f"{spec.name} not ready within {spec.ready.timeout_s:g} s of its restart"
+            return None
+        how = f"{spec.name} exited with code {code}" + (f" ({_signal_name(-code)})" if code < 0 else "")
+        if code == 0 or not spec.restart:
+            return how
+        r.restart_times = [t for t in r.restart_times if now - t < RESTART_WINDOW_S]
+        if len(r.restart_times) >= spec.restart_limit_per_minute:
+            return (f"{how}: it failed {len(r.restart_times) + 1} times within a minute, beyond its "
+                    f"restart_limit_per_minute of {spec.restart_limit_per_minute}")
+        delay = spec.restart_backoff_s * 2 ** len(r.restart_times)
+        r.restart_times.append(now)
+        r.restart_at = now + delay
+        self.say(f"{how}; restart {len(r.restart_times)} within a minute (limit {spec.restart_limit_per_minute}) "
+                 f"in {delay:g} s")
+        return None
 
     def stop(self) -> None:
         """Stop every service, dependants first; nothing is left running. ``start`` may follow."""

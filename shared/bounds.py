@@ -7,7 +7,9 @@ enclosure [Phi_ID] of w_ID over Delta in [Delta] and d in [-d_max, d_max] (eq. 1
 element-wise magnitude (eq. 11), so that rho_i >= |w_ID,i| (eq. 13).
 
 Kinematics are point-valued, as in the interval model (shared/model.py); everything that depends
-on the uncertain parameters is a guaranteed enclosure with outward rounding.
+on the uncertain parameters is a guaranteed enclosure with outward rounding (the exact hull also
+bounds the rounding of Pinocchio's regressor). With ``velocity_noise`` delta the friction mismatch is
+covered for every true velocity within +-delta of the measured one (Coulomb reversals included).
 """
 from __future__ import annotations
 
@@ -25,26 +27,27 @@ from .library import GazSigmoid, ViscousCoulomb
 from .model import RobotModel, _vec6, friction_enclosure, friction_torque
 
 _EPS = np.finfo(float).eps
-_OUTWARD = np.array([[-np.inf], [np.inf]])  # nextafter directions for stacked (lower, upper) rows
+_SLACK = 1.0 + 16.0 * _EPS  # covers a few roundings of a scalar bound
 
 
-def _checked_disturbance(disturbance, n: int) -> np.ndarray:
+def _checked_disturbance(disturbance, n: int, where: str = "bounds disturbance", unit: str = "N·m") -> np.ndarray:
     try:
         d = np.broadcast_to(np.asarray(disturbance, dtype=float), (n,)).copy()
     except (TypeError, ValueError):
-        raise InputError("bounds disturbance", f"must be a number or a list of {n} numbers (N·m), "
-                                               f"got {disturbance!r}") from None
+        raise InputError(where, f"must be a number or a list of {n} numbers ({unit}), got {disturbance!r}") from None
     if not np.all(np.isfinite(d)) or np.any(d < 0):
-        raise InputError("bounds disturbance", f"must be finite and non-negative (N·m), got {d.tolist()}")
+        raise InputError(where, f"must be finite and non-negative ({unit}), got {d.tolist()}")
     return d
 
 
 class _Bound:
     """Shared construction, state checks and eq. 11; subclasses define ``phi`` (eq. 12)."""
 
-    def __init__(self, model: RobotModel, disturbance: float | np.ndarray = 0.0):
+    def __init__(self, model: RobotModel, disturbance: float | np.ndarray = 0.0, velocity_noise=0.0):
         self.model = model
         self.disturbance = _checked_disturbance(disturbance, model.dof)
+        self._noise = _VelocityNoise(model, _checked_disturbance(velocity_noise, model.dof, "bounds velocity_noise",
+                                                                 "rad/s"))
         self._shape = (model.dof,)
         self._pm = pinocchio_model(model)
         self._data = self._pm.createData()
@@ -68,59 +71,90 @@ class _Bound:
         lower, upper = self.phi(q, qd, y)
         return np.maximum(np.abs(lower), np.abs(upper))
 
+    def nominal_and_rho(self, q, qd, y) -> tuple[np.ndarray, np.ndarray]:
+        """(tau_0, rho): see ExactHull.nominal_and_rho."""
+        return pin.rnea(self._pm, self._data, q, qd, y) + friction_torque(self.model, qd), self.rho(q, qd, y)
+
 
 class _SigmoidMismatch:
-    """Enclosure of f(qd; [p]) - f(qd; p_0) for the sigmoid friction of Gaz et al. 2019 (part of f in
-    eq. 4), f = p1·(sigma(p2·(qd + p3)) - sigma(p2·p3)), for all n joints (0 for joints with another
-    friction model): the interval evaluation of GazSigmoid.enclose, in plain floating point for the
-    box and the zero-width nominal at once, plus an a-priori bound on its rounding error.
+    """A bound on |f(qd; p) - f(qd; p_0)| over the box for the sigmoid friction of Gaz et al. 2019 (part
+    of f in eq. 4), f = p1·S, S = sigma(p2·(qd + p3)) - sigma(p2·p3), for all n joints (0 for joints
+    with another friction model), linear in |S_0| = |S(qd; p_0)| and |qd| so that ExactHull carries it
+    in two columns of its one product.
 
-    With p1, p2 >= 0 the bounds are corner values: sigma(p2 (qd + p3)) is increasing in p3 and
-    monotone in p2, so [s1] = sigma of the smallest / largest corner argument; [f] = [p1]·([s1] - [s0])
-    with [s0] = [sigma(p2 p3)] (qd-free, an outward-rounded interval). Rounding: the argument x is
-    computed within 2.01u|x|, sigma' <= 1/4, expit(x) = 1/(1 + exp(-x)) is within 2 eps relative (a
-    faithful exp) or below _TINY absolute (underflow), the differences and products within u each;
-    in all |error| <= p1_max·(eps·(7 + 0.52|x|) + _TINY), and ``error0 + error1·|qd|`` is twice that."""
+    With r_k = max |p_k - p_k0| and m_k = max |p_k| over the box: f - f_0 = (p1 - p10) S + p10 (S - S_0),
+    |S| <= |S_0| + |S - S_0|, and as sigma' <= 1/4, |S - S_0| <= (|dx| + |dx_0|) / 4 with |dx| <=
+    r2 |qd| + r2 m3 + m2 r3 and |dx_0| <= r2 m3 + m2 r3: |f - f_0| <= r1 |S_0| + (r1 + |p10|)·(r2 |qd| / 4
+    + (r2 m3 + m2 r3) / 2). Rounding of the computed S_0 and f_0 (f_0 is the value the controller applies):
+    the argument x is computed within 2.01u|x|, sigma' <= 1/4, expit(x) = 1/(1 + exp(-x)) is within
+    2 eps relative (a faithful exp) or below _TINY absolute (underflow), the differences and products
+    within u each; in all |error| <= p1_max·(eps·(7 + 0.52|x|) + _TINY), and ``error0 + error1·|qd|``
+    is twice that (once for S_0 in the bound, once for f_0)."""
 
     def __init__(self, joints: np.ndarray, params, n: int):
-        if np.any(params.box.lo[:, :2] < 0):
-            raise InputError(f"bounds friction of joints {joints.tolist()}",
-                             "the sigmoid friction bound needs phi1 >= 0 and phi2 >= 0 over the box")
-        lo, hi = np.zeros((2, n, 3)), np.zeros((2, n, 3))  # (box, nominal) x joint x (p1, p2, p3)
-        lo[0, joints], hi[0, joints] = params.box.lo, params.box.hi
-        lo[1, joints] = hi[1, joints] = params.nominal
-        self._p1 = np.stack([lo[..., 0], hi[..., 0]])[:, None]
-        self._p2 = np.stack([lo[..., 1], hi[..., 1]])[:, None]
-        self._p3 = np.stack([lo[..., 2], hi[..., 2]])
-        s0 = 1.0 / (1.0 + ia.exp(-(Interval(lo[..., 1], hi[..., 1]) * Interval(lo[..., 2], hi[..., 2]))))
-        self._s0_swapped = np.stack([s0.hi, s0.lo])
-        p1, p2, p3 = hi[0, :, 0], hi[0, :, 1], np.maximum(np.abs(lo[0, :, 2]), np.abs(hi[0, :, 2]))
+        p0 = np.zeros((n, 3))
+        p0[joints] = params.nominal
+        r, m = np.zeros((n, 3)), np.zeros((n, 3))
+        r[joints] = np.maximum(_up(params.box.hi - params.nominal), _up(params.nominal - params.box.lo))
+        m[joints] = np.maximum(np.abs(params.box.lo), np.abs(params.box.hi))
+        self._p1, self._p2, self._p3 = p0[:, 0], p0[:, 1], p0[:, 2]
+        self._s0 = expit(self._p2 * self._p3)
+        slack = 1.0 + 16.0 * _EPS  # the few roundings of the coefficients below
+        lever = (r[:, 0] + np.abs(p0[:, 0])) * slack
+        self.s_radius = _up(r[:, 0])
+        self.qd_radius = _up(lever * r[:, 1] * 0.25)
+        self.const = _up(lever * (r[:, 1] * m[:, 2] + m[:, 1] * r[:, 2]) * 0.5)
+        p1, p2, p3 = m[:, 0], m[:, 1], m[:, 2]
         self.error0 = _up(2 * p1 * (_EPS * (7 + p2 * p3) + _TINY))
         self.error1 = _up(2 * _EPS * p1 * p2)
-        self._buffer = np.empty((2, 2, n))
+
+    def nominal(self, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(S_0, f_0 = p10 S_0) at velocity ``qd``."""
+        # eq. 6: f0(qd) of n0 for the sigmoid joints
+        s = expit(self._p2 * (qd + self._p3))
+        s -= self._s0
+        return s, self._p1 * s
+
+
+class _VelocityNoise:
+    """The friction mismatch between the true velocity and the measured one: a bound on
+    |f(qd_t; Delta) - f(qd; Delta)| for every Delta in the box and |qd_t - qd| <= delta (the
+    measurement within ``velocity_noise_sigmas`` sigma_qd). Viscous: max|f_v| delta; Coulomb: up to
+    2 max|f_c| where the sign can change (|qd| <= delta, a reversal), 0 elsewhere; sigmoid:
+    max p1 · max p2 / 4 · delta (the slope of sigma is at most 1/4)."""
+
+    def __init__(self, model: RobotModel, delta: np.ndarray):
+        self.delta = delta
+        self.const, self.reversal = np.zeros(model.dof), np.zeros(model.dof)
+        for group in model.friction:
+            mag = np.maximum(np.abs(group.params.box.lo), np.abs(group.params.box.hi))
+            j = group.joints
+            if group.kind == ViscousCoulomb.kind:
+                self.const[j] = _up(mag[:, 0] * delta[j])
+                self.reversal[j] = np.where(delta[j] > 0, _up(2.0 * mag[:, 1]), 0.0)  # delta 0: qd_t = qd
+            elif group.kind == GazSigmoid.kind:
+                self.const[j] = _up(_up(mag[:, 0] * mag[:, 1]) * _up(0.25 * delta[j]))
 
     def __call__(self, qd: np.ndarray) -> np.ndarray:
-        """(lower, upper) of the mismatch, each row n, before the rounding error bound."""
-        buf = self._buffer
-        prod = self._p2 * (self._p3 + qd)  # the argument at the corners
-        np.minimum(prod[0, 0], prod[1, 0], out=buf[0])
-        np.maximum(prod[0, 1], prod[1, 1], out=buf[1])
-        prod = self._p1 * (expit(buf) - self._s0_swapped)
-        np.minimum(prod[0, 0], prod[1, 0], out=buf[0])
-        np.maximum(prod[0, 1], prod[1, 1], out=buf[1])
-        return buf[:, 0] - buf[::-1, 1]  # [f([p])] - [f(p_0)]
+        """(n,) the bound at measured velocity ``qd``."""
+        return _up(self.const + self.reversal * (np.abs(qd) <= self.delta))
 
 
 class ExactHull(_Bound):
-    """Default: torque is linear in the standard inertial parameters."""
+    """Default: torque is linear in the standard inertial parameters.
 
-    def __init__(self, model: RobotModel, disturbance: float | np.ndarray = 0.0):
-        super().__init__(model, disturbance)
+    w_ID is enclosed to the last bit: the product's rounding (a-priori, gamma_2K), the rounding of
+    the nominal torque the controller applies (``nominal_and_rho``), and the rounding of Pinocchio's
+    floating-point regressor (``regressor_error``) are all in rho."""
+
+    def __init__(self, model: RobotModel, disturbance: float | np.ndarray = 0.0, velocity_noise=0.0):
+        super().__init__(model, disturbance, velocity_noise)
         n = model.dof
         # The linear parameters p and their regressor columns W: the 10n standard inertial
         # parameters (pinocchio's regressor Y), the armature (column y_i), viscous and Coulomb
-        # friction (qd_i, sign(qd_i)); then columns of nominal 0: the disturbance (a constant 1,
-        # radius d_max plus the sigmoid's constant error bound) and the sigmoid's error in |qd_i|.
+        # friction (qd_i, sign(qd_i)); then columns of nominal 0: a constant 1 (radius d_max, the
+        # sigmoid's constant error bound and the velocity-noise constant), the sigmoid's error in
+        # |qd_i|, the Coulomb reversal (1 where |qd_i| <= delta_i) and the regressor's rounding.
         boxes = [model.inertial.box.reshape(-1), model.armature.box]
         nominals = [model.inertial.nominal.reshape(-1), model.armature.nominal]
         self._viscous, self._sigmoid = np.zeros(0, dtype=int), None
@@ -135,48 +169,120 @@ class ExactHull(_Bound):
                 raise InputError(f"bounds friction of joints {group.joints.tolist()}",
                                  f"no mismatch bound for friction kind {group.kind!r}")
         box = Interval(np.concatenate([b.lo for b in boxes]), np.concatenate([b.hi for b in boxes]))
+        nominal = np.concatenate(nominals)
         # fl(mid - nominal) is within eps·|offset| of the exact offset: move that into the radius
-        offset = box.mid - np.concatenate(nominals)
-        rad = [_up(box.rad + _up(_EPS * np.abs(offset))), self.disturbance]
-        if self._sigmoid is not None:
-            rad = [rad[0], _up(self.disturbance + self._sigmoid.error0), self._sigmoid.error1]
-        rad = np.concatenate(rad)
-        offset = np.concatenate([offset, np.zeros(rad.size - offset.size)])
+        offset = box.mid - nominal
+        noise = self._noise
+        const = _up(_up(self.disturbance + noise.const) + _TINY)  # _TINY: underflow in the product
+        rad = [_up(box.rad + _up(_EPS * np.abs(offset))), const]
+        sigmoid = self._sigmoid
+        if sigmoid is not None:  # columns |qd_i| and S_0,i (see _SigmoidMismatch)
+            rad = [rad[0], _up(_up(const + sigmoid.error0) + sigmoid.const), _up(sigmoid.error1 + sigmoid.qd_radius),
+                   sigmoid.s_radius]
+        reversal = noise.reversal[self._viscous]
+        rad = np.concatenate(rad + [reversal[reversal > 0], self._regressor_radius(model, box)])
         k = rad.size
-        # One product [W, |W|]·[[offset, offset], [-v, v]] gives (lower, upper) in a 2K-term sum
-        # with error <= g|W|·(|offset| + v), g = gamma_2K: v = rad + 3g(|offset| + rad) covers it.
+        offset = np.concatenate([offset, np.zeros(k - offset.size)])
+        nominal = np.concatenate([nominal, np.zeros(k - nominal.size)])
+        # One product [W, |W|]·[[offset, offset, p_0], [-v, v, 0]] gives (lower, upper, W p_0) in 2K-term
+        # sums with error <= g|W|·(|offset| + v) (|p_0| for the nominal torque, which w_ID is relative
+        # to), g = gamma_2K: v = rad + 3g(|offset| + rad + |p_0|) covers it.
         g = 3.0 * _gamma(2 * k)
-        v = _up(rad + _up(g * _up(np.abs(offset) + rad)))
-        self._combine = np.block([[offset[:, None], offset[:, None]], [-v[:, None], v[:, None]]])
+        v = _up(rad + _up(g * _up(_up(np.abs(offset) + rad) + np.abs(nominal))))
+        zero = np.zeros(k)
+        self._combine = np.column_stack([np.concatenate([offset, -v]), np.concatenate([offset, v]),
+                                         np.concatenate([nominal, zero])])
         self._WW = np.zeros((n, 2 * k))  # [W, |W|]
         self._W, self._absW = self._WW[:, :k], self._WW[:, k:]
+        self._out = np.empty((n, 3))  # (lower, upper, W p_0) per joint
+        self._abs = np.empty((n, 2))
         rows = np.arange(n)
-        self._W[rows, box.lo.size + rows] = 1.0  # the disturbance columns
+        const_col = box.lo.size
+        self._W[rows, const_col + rows] = 1.0
         self._k_inertial = 10 * n
         cols = 2 * k  # flat indices into _WW
+        nv = self._viscous.size
         self._armature_cols = rows * cols + 10 * n + rows
-        self._viscous_cols = self._viscous * cols + 11 * n + np.arange(self._viscous.size)
-        self._coulomb_cols = self._viscous_cols + self._viscous.size
-        self._sigmoid_cols = rows * cols + box.lo.size + n + rows
+        self._viscous_cols = self._viscous * cols + 11 * n + np.arange(nv)
+        self._coulomb_cols = self._viscous_cols + nv
+        col = const_col + n
+        self._sigmoid_cols = rows * cols + col + rows
+        self._s0_cols = self._sigmoid_cols + n
+        col += 2 * n if self._sigmoid is not None else 0
+        self._reversing = np.flatnonzero(reversal > 0)  # index into the viscous-Coulomb joints
+        self._reversal_cols = self._viscous[self._reversing] * cols + col + np.arange(self._reversing.size)
+        self._reversal_delta = noise.delta[self._viscous[self._reversing]]
+        col += self._reversing.size
+        self._regressor_cols = rows * cols + col + rows
 
-    def phi(self, q, qd, y) -> tuple[np.ndarray, np.ndarray]:
-        """eq. 12 as an exact hull: W·(p_mid - p_0) ± |W|·p_rad over the linear parameters p
-        (plus the sigmoid friction enclosure)."""
-        q, qd, y = self._state(q, qd, y)
-        WW, sigmoid = self._WW, self._sigmoid
+    def _regressor_radius(self, model: RobotModel, box: Interval) -> np.ndarray:
+        """(n,) radii of the regressor's rounding column: with S(qd, y) in the column, row i of w_ID
+        gains at most regressor_error(S) · sum over the inertial parameters of links j >= i of max|p|
+        (row i of Y is zero before link i)."""
+        n = model.dof
+        mag = np.maximum(np.abs(box.lo[:10 * n]), np.abs(box.hi[:10 * n])).reshape(n, 10).sum(axis=1)
+        translation = np.linalg.norm(model.placements[:, :3, 3], axis=1)
+        self._reach = float(_up(np.sum(translation) * (1.0 + 4.0 * n * _EPS)))  # L >= every lever arm
+        self._lever, self._n = float(_up(1.0 + self._reach)), float(n)
+        self._gravity = float(_up(np.linalg.norm(model.gravity) * (1.0 + 4.0 * _EPS)))
+        self._regressor_gamma = 8.0 * math.sqrt(6.0) * _gamma(16 * (2 * n + 4)) * (1.0 + self._reach)
+        suffix = np.cumsum(mag[::-1])[::-1] * (1.0 + 2.0 * n * _EPS)  # each sum within gamma_n, rounded up
+        return _up(_up(suffix) * self._regressor_gamma)
+
+    def regressor_scale(self, qd: np.ndarray, y: np.ndarray) -> float:
+        """S(qd, y) >= the 2-norm of every body-regressor column: g + (1 + L)(A + 3 Omega^2) with
+        Omega >= sum |qd_k| >= |omega_j|, A >= sum |y_k| and L the summed joint offsets (every lever
+        arm), so |alpha_j| <= A + Omega^2, |v_j| <= Omega L, |a_j - g| <= L (A + 3 Omega^2)."""
+        # (sum |qd|)^2 <= n |qd|^2, sum |y| <= sqrt(n |y|^2); 1 + 16 eps covers these few roundings
+        return (self._gravity + self._lever * (math.sqrt(self._n * float(y @ y)) + 3.0 * self._n * float(qd @ qd))) \
+            * _SLACK
+
+    def regressor_error(self, qd: np.ndarray, y: np.ndarray) -> float:
+        """A-priori bound on |fl(Y) - Y| per entry of Pinocchio's regressor at (q, qd, y), any q.
+
+        Y's block (i, j) is S_i^T X*_{i<-j} Y_j(v_j, a_j): a forward recursion of v, a over the links,
+        the body regressor and a backward transform, each of the <= 2n + 4 spatial steps a rigid
+        motion (3-term dot products of rotations that are orthogonal to within a few ulps, so errors
+        are not amplified), a cross product and a sum, <= 16 roundings deep on 6-vectors of 2-norm
+        <= (1 + L) S. Higham's bound gamma_{16 (2n + 4)} sqrt(6) (1 + L) S, with a factor 8 to spare,
+        is checked against an 80-bit recomputation in the tests."""
+        return self._regressor_gamma * self.regressor_scale(qd, y)
+
+    def _fill(self, q, qd, y):
+        """[W, |W|] at the state."""
+        WW = self._WW
         WW[:, :self._k_inertial] = pin.computeJointTorqueRegressor(self._pm, self._data, q, qd, y)
         WW.flat[self._armature_cols] = y
         if self._viscous.size:
             v = qd[self._viscous]
             WW.flat[self._viscous_cols] = v
             WW.flat[self._coulomb_cols] = np.sign(v)
-        if sigmoid is None:
-            np.abs(self._W, out=self._absW)
-            return self._finite((WW @ self._combine).T)
-        WW.flat[self._sigmoid_cols] = qd
+            if self._reversing.size:
+                WW.flat[self._reversal_cols] = np.abs(v[self._reversing]) <= self._reversal_delta
+        f0 = None
+        if self._sigmoid is not None:
+            WW.flat[self._sigmoid_cols] = qd
+            s0, f0 = self._sigmoid.nominal(qd)
+            WW.flat[self._s0_cols] = s0
+        WW.flat[self._regressor_cols] = self.regressor_scale(qd, y)
         np.abs(self._W, out=self._absW)
-        # one more rounding, of the sum with the sigmoid part
-        return self._finite(np.nextafter((WW @ self._combine).T + sigmoid(qd), _OUTWARD))
+        return np.dot(WW, self._combine, out=self._out), f0
+
+    def phi(self, q, qd, y) -> tuple[np.ndarray, np.ndarray]:
+        """eq. 12 as an exact hull: W·(p_mid - p_0) ± |W|·p_rad over the linear parameters p
+        (the sigmoid friction by its linear bound)."""
+        q, qd, y = self._state(q, qd, y)
+        return self._finite(self._fill(q, qd, y)[0][:, :2].T.copy())
+
+    def nominal_and_rho(self, q, qd, y) -> tuple[np.ndarray, np.ndarray]:
+        """(tau_0, rho) for float arrays of the right shape (the controller's hot path): tau_0 =
+        M0(q) y + c0 + g0 + f(qd; p_0), the model's own friction (Coulomb's sign(qd) included; the
+        controller adds its smoothing correction), and rho of eq. 11 relative to the computed tau_0."""
+        out, f0 = self._fill(q, qd, y)
+        a = np.abs(out[:, :2], out=self._abs)
+        if not math.isfinite(a.sum() + out[:, 2].sum()):
+            raise InputError("bounds state", "q, qd and y must be finite")
+        return (out[:, 2] if f0 is None else out[:, 2] + f0), np.maximum(a[:, 0], a[:, 1])
 
 
 class IANEA(_Bound):
@@ -186,8 +292,8 @@ class IANEA(_Bound):
     physical link parameters m, c, I_C (the eq. 5 boxes, see _physical_boxes), plus the armature
     and friction boxes."""
 
-    def __init__(self, model: RobotModel, disturbance: float | np.ndarray = 0.0):
-        super().__init__(model, disturbance)
+    def __init__(self, model: RobotModel, disturbance: float | np.ndarray = 0.0, velocity_noise=0.0):
+        super().__init__(model, disturbance, velocity_noise)
         n = model.dof
         mass, com, inertia = _physical_boxes(model)
         self._mass = Interval(np.repeat(mass.lo, 3), np.repeat(mass.hi, 3))
@@ -243,8 +349,9 @@ class IANEA(_Bound):
             child = ia.matvec(_wrench_transform(R[i], p[i]), Interval._raw(lo[i], hi[i]))
             parent = Interval._raw(lo[i - 1], hi[i - 1]) + child
             lo[i - 1], hi[i - 1] = parent.lo, parent.hi
+        noise = self._noise(qd)  # the true velocity within +-delta of the measured one
         tau = (Interval._raw(lo[:, 5], hi[:, 5]) + self._armature * y + friction_enclosure(self.model, qd)
-               - (tau0 + friction_torque(self.model, qd)) + self._d)
+               - (tau0 + friction_torque(self.model, qd)) + self._d + Interval._raw(-noise, noise))
         return self._finite(np.array([tau.lo, tau.hi]))
 
 
@@ -288,10 +395,12 @@ def _wrench_transform(R: np.ndarray, p: np.ndarray) -> np.ndarray:
 BOUND_METHODS = {"exact": ExactHull, "ianea": IANEA}
 
 
-def make_bound(model: RobotModel, method: str = "exact", disturbance=0.0):
-    """The rho bound of a deployment: ``method`` is a key of BOUND_METHODS."""
+def make_bound(model: RobotModel, method: str = "exact", disturbance=0.0, velocity_noise=0.0):
+    """The rho bound of a deployment: ``method`` is a key of BOUND_METHODS; ``velocity_noise`` (rad/s,
+    scalar or per joint): the friction mismatch is covered for true velocities this far from the
+    measured one."""
     try:
         cls = BOUND_METHODS[method]
     except (KeyError, TypeError):
         raise InputError("bounds method", f"unknown method {method!r}; known: {sorted(BOUND_METHODS)}") from None
-    return cls(model, disturbance)
+    return cls(model, disturbance, velocity_noise)

@@ -1,8 +1,9 @@
 """The robust inverse-dynamics PID controller of the paper (Sec. III, eqs. 6-28) and its baselines.
 
 - ``robust``: u = M0(q) y + n0(q, qd) + kappa_eff z, y = qdd_d + K_D de + K_P e + K_I int e (eqs. 6, 7),
-  z = B^T P xi (eqs. 15, 16), kappa_eff = max(kappa_C, 1 + ||rho||) (eqs. 26, 27) with rho from the
-  interval bound (eq. 11) at (q, qd, y) every cycle, and kappa_C regulated online (``shared.tuner``).
+  z = B^T P xi with one constant P per deployment (eqs. 15-17), kappa_eff = max(kappa_C, 1 + ||rho||)
+  (eqs. 26, 27) with rho from the interval bound (eq. 11) at (q, qd, y) every cycle, and kappa_C
+  regulated online (``shared.tuner``); M0 y + n0 and rho come from one regressor (``nominal_and_rho``).
 - ``id_pid``: the same law without the robust term (the paper's "standard" controller).
 - ``classical``: the unit-vector robust inverse-dynamics controller (Siciliano et al. 2010 §8.5.3, as
   revised by Bascetta & Rocco 2010), the paper's Fig. 10 comparison.
@@ -26,8 +27,9 @@ from .errors import InputError
 from .gains import Gains, automatic_gains, sample_configurations
 from .library import FRICTION_MODELS, ViscousCoulomb
 from .model import RobotModel
-from .tuner import KappaTuner, check_band
-from .validation import check_keys, nonneg, number
+from .ranges import CONTROL_RANGES, Range
+from .tuner import TUNER_PSD, KappaTuner, check_band
+from .validation import check_keys
 
 __all__ = ["ControlSettings", "Gains", "Deployment", "ClassicalConstants", "Reference", "Diagnostics",
            "StepResult", "Controller", "RobustController", "IdPidController", "ClassicalController",
@@ -37,6 +39,7 @@ CONTROLLERS = ("robust", "id_pid", "classical")
 # Monte Carlo sizes for the classical controller's constants (deployment time only)
 CLASSICAL_CONFIGURATIONS = 200
 CLASSICAL_PARAMETER_DRAWS = 8
+FLOOR_STATES = 200  # Monte Carlo states of the kappa-floor check (deployment time only)
 
 
 class Reference(NamedTuple):
@@ -72,61 +75,55 @@ class ControlSettings:
     disturbance_bound: float | tuple = 0.0  # N m, |d_i| bound: scalar or one per joint
     # rad s, anti-windup clamp on |int e_i|; None: tau_max,i / (K_I min_q M0_ii(q)) per joint (gains.py)
     integral_limit: float | None = None
-    # per-joint Q block weights on (omega^2 int e, omega e, de), times M0_ii(q): gains.scaled_weights
+    # per-joint Q block weights on (omega^2 int e, omega e, de), times the constant m_i: gains.scaled_weights
     q_weight: tuple = (1.0, 1.0, 1.0)
     # overall scale of Q (free in the paper); None: gains.noise_matched_scale from the noise band
     q_scale: float | None = None
     friction_smoothing: float = 0.1  # rad/s: n0 uses tanh(qd / this) for Coulomb's sign(qd)
     classical_boundary_layer: float = 0.01  # epsilon of the classical controller, units of z
     watchdog_periods: int = 20  # the controller faults after this many control periods without a valid state
+    # rho covers the friction mismatch for true velocities within this many sigma_qd of the measured one
+    velocity_noise_sigmas: float = 4.0
+    tuner_psd: str = "paper"  # "paper" (one batch, eq. 29) | "welch" (the last batches, overlapping segments)
+    # accept a design whose kappa floor can exceed kappa_max (the fastest pole leaves the sampling rule)
+    allow_kappa_over_cap: bool = False
 
     def __post_init__(self):
         w = "control"
-        pos = lambda name: _positive(getattr(self, name), f"{w}.{name}")  # noqa: E731
-        pos("rate_hz")
+        check = lambda name: CONTROL_RANGES[name].check(getattr(self, name), f"{w}.{name}")  # noqa: E731
+        check("rate_hz")
         if not isinstance(self.controller, str) or self.controller not in CONTROLLERS:
             raise InputError(f"{w}.controller", f"must be one of {list(CONTROLLERS)}, got {self.controller!r}")
         if not isinstance(self.integral, bool):
             raise InputError(f"{w}.integral", f"must be true or false, got {self.integral!r}")
         for name in ("sigma_u_min", "sigma_u_max", "sigma_qd", "friction_smoothing", "classical_boundary_layer",
-                     "tuner_lambda"):
-            pos(name)
-        if self.integral_limit is not None:
-            pos("integral_limit")
+                     "tuner_lambda", "eta", "mc_samples", "seed", "tuner_window", "watchdog_periods", "kappa_init",
+                     "tuner_pause_speed"):
+            check(name)
+        for name in ("integral_limit", "q_scale", "psd_cutoff_hz"):  # None: derived (psd_cutoff_hz: below)
+            if getattr(self, name) is not None:
+                check(name)
         if self.sigma_u_min >= self.sigma_u_max:
             raise InputError(f"{w}.sigma_u_min", f"must be below sigma_u_max ({self.sigma_u_max}), "
                                                  f"got {self.sigma_u_min}")
-        if number(self.eta, f"{w}.eta") < 1.0:
-            raise InputError(f"{w}.eta", f"must be at least 1, got {self.eta}")
-        for name, low, high in (("mc_samples", 1, 10 ** 6), ("seed", 0, 2 ** 63 - 1), ("tuner_window", 8, 2 ** 16),
-                                ("watchdog_periods", 1, 10 ** 6)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= high:
-                raise InputError(f"{w}.{name}", f"must be an integer in {low}..{high}, got {v!r}")
-        pos("kappa_init")
-        if self.q_scale is not None:
-            pos("q_scale")
-        if self.psd_cutoff_hz is None:
+        if self.psd_cutoff_hz is None:  # f_s / 10: inside its range for every rate in range
             object.__setattr__(self, "psd_cutoff_hz", self.rate_hz / 10.0)
-        pos("psd_cutoff_hz")
         check_band(self.tuner_window, self.rate_hz, self.psd_cutoff_hz)
-        if isinstance(self.tuner_pause_speed, bool) or not isinstance(self.tuner_pause_speed, (int, float)) \
-                or math.isnan(self.tuner_pause_speed) or self.tuner_pause_speed < 0:
-            raise InputError(f"{w}.tuner_pause_speed", f"must be a non-negative number (inf: tuner off), "
-                                                       f"got {self.tuner_pause_speed!r}")
         if not isinstance(self.bound_method, str) or self.bound_method not in BOUND_METHODS:
             raise InputError(f"{w}.bound_method", f"must be one of {sorted(BOUND_METHODS)}, got {self.bound_method!r}")
         d = self.disturbance_bound
         if isinstance(d, (list, tuple)):
-            object.__setattr__(self, "disturbance_bound",
-                               tuple(nonneg(x, f"{w}.disturbance_bound[{k}]") for k, x in enumerate(d)))
+            object.__setattr__(self, "disturbance_bound", tuple(CONTROL_RANGES["disturbance_bound"].check(
+                x, f"{w}.disturbance_bound[{k}]") for k, x in enumerate(d)))
         else:
-            nonneg(d, f"{w}.disturbance_bound")
+            check("disturbance_bound")
         qw = self.q_weight
         if not isinstance(qw, (list, tuple)) or len(qw) != 3:
             raise InputError(f"{w}.q_weight", f"must be 3 positive weights on (omega^2 int e, omega e, de), "
                                               f"got {qw!r}")
-        object.__setattr__(self, "q_weight", tuple(_positive(x, f"{w}.q_weight[{k}]") for k, x in enumerate(qw)))
+        object.__setattr__(self, "q_weight", tuple(CONTROL_RANGES["q_weight"].check(x, f"{w}.q_weight[{k}]")
+                                                   for k, x in enumerate(qw)))
+        _check_guarantee_settings(self, w)
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "control") -> "ControlSettings":
@@ -144,10 +141,14 @@ class ControlSettings:
         return d
 
 
-def _positive(v, where: str) -> float:
-    if number(v, where) <= 0:
-        raise InputError(where, f"must be positive, got {v!r}")
-    return float(v)
+def _check_guarantee_settings(s: ControlSettings, w: str) -> None:
+    """The checks of velocity_noise_sigmas, tuner_psd and allow_kappa_over_cap."""
+    object.__setattr__(s, "velocity_noise_sigmas", Range(0, 10).check(s.velocity_noise_sigmas,
+                                                                      f"{w}.velocity_noise_sigmas"))
+    if not isinstance(s.tuner_psd, str) or s.tuner_psd not in TUNER_PSD:
+        raise InputError(f"{w}.tuner_psd", f"must be one of {list(TUNER_PSD)}, got {s.tuner_psd!r}")
+    if not isinstance(s.allow_kappa_over_cap, bool):
+        raise InputError(f"{w}.allow_kappa_over_cap", f"must be true or false, got {s.allow_kappa_over_cap!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -175,6 +176,9 @@ class Deployment:
     friction: NominalFriction  # f0 of n0
     bound: object | None  # shared.bounds bound (None for id_pid, which needs none)
     classical: ClassicalConstants | None  # only for the classical controller
+    warnings: tuple[str, ...] = ()  # what the design accepted against the sampling rule (allow_kappa_over_cap)
+    xi_bound_factor: float = 0.0  # C of eq. 22: ||xi|| ultimately <= C ||rho|| / kappa_eff (robust only)
+    xi_bound: float = 0.0  # eq. 22 per deployment: C max ||rho|| / (1 + max ||rho||) over the floor check's states
 
 
 class Diagnostics(NamedTuple):
@@ -185,6 +189,7 @@ class Diagnostics(NamedTuple):
     error_norm: float  # ||q_d - q||
     bound_method: str
     flags: tuple[str, ...]  # "nonfinite_input", "saturated", "rate_limited", "kappa_floor", "tuner_paused"
+    xi_bound: float = 0.0  # eq. 22 at this cycle: C ||rho|| / kappa_eff (robust; 0 for the baselines)
 
 
 class StepResult(NamedTuple):
@@ -215,12 +220,53 @@ def make_deployment(model: RobotModel, settings: ControlSettings | None = None, 
                             integral_limit=settings.integral_limit)
     friction = NominalFriction.of(model, settings.friction_smoothing)
     bound = None if settings.controller == "id_pid" else make_bound(
-        model, method=settings.bound_method, disturbance=disturbance)
+        model, method=settings.bound_method, disturbance=disturbance,
+        velocity_noise=settings.velocity_noise_sigmas * settings.sigma_qd)
+    warnings, xi_factor, xi_bound = [], 0.0, 0.0
+    if settings.controller == "robust":
+        rho_max = _floor_check(model, settings, gains, bound, friction, warnings)
+        xi_factor = gains.ultimate_bound_factor(settings.eta)
+        xi_bound = xi_factor * rho_max / (1.0 + rho_max)  # eq. 22 with kappa_eff >= 1 + ||rho|| (eq. 27)
     if settings.controller != "classical":
         classical = None
     elif classical is None:
         classical = classical_constants(model, gains, settings, bound, friction)
-    return Deployment(str(deployment_id), model, settings, gains, disturbance, friction, bound, classical)
+    return Deployment(str(deployment_id), model, settings, gains, disturbance, friction, bound, classical,
+                      tuple(warnings), xi_factor, xi_bound)
+
+
+def _floor_check(model: RobotModel, settings: ControlSettings, gains: Gains, bound, friction, warnings: list) -> float:
+    """max ||rho|| over FLOOR_STATES Monte Carlo states (q in range, qd and y uniform within the
+    velocity and acceleration limits, 10 rad/s^2 where none is given). A design where kappa_max is
+    0 (eq. 24 capped by the sampling rule) or where 1 + ||rho|| can exceed kappa_max (the floor of
+    eq. 27 wins, and the fastest pole leaves |s| <= 2 pi f_s / 30) is refused, or with
+    ``allow_kappa_over_cap`` accepted with the reason appended to ``warnings``."""
+    # eqs. 11, 27 over the Monte Carlo states; end of III.C: the sampling cap kappa_max
+    rng = np.random.default_rng(settings.seed + 2)
+    limits = model.limits
+    acc = np.where(np.isfinite(limits.acceleration), limits.acceleration, 10.0)
+    qs = sample_configurations(model, FLOOR_STATES, settings.seed + 2)
+    rho_max = 0.0
+    for q in qs:
+        qd = rng.uniform(-1.0, 1.0, model.dof) * limits.velocity
+        rho = bound.rho(q, qd, rng.uniform(-1.0, 1.0, model.dof) * acc) + friction(qd)[1]
+        rho_max = max(rho_max, float(np.linalg.norm(rho)))
+    problems = []
+    if gains.omega_requested > gains.omega_max:
+        problems.append(("control.rate_hz", f"eq. 24 asks for omega = {gains.omega_requested:.4g} rad/s, above the "
+                         f"sampling cap 2 pi f_s / 30 = {gains.omega_max:.4g} rad/s at rate_hz {settings.rate_hz:g}: "
+                         f"the poles sit on the cap, kappa_max = {gains.kappa_max:.4g} and kappa_init = "
+                         f"{gains.kappa_init:.4g}, so the floor 1 + ||rho|| is the robust gain at every cycle"))
+    if 1.0 + rho_max > gains.kappa_max:
+        problems.append(("control.allow_kappa_over_cap", f"1 + ||rho|| reaches {1.0 + rho_max:.4g} over "
+                         f"{FLOOR_STATES} Monte Carlo states (velocities and accelerations within the limits), above "
+                         f"kappa_max = {gains.kappa_max:.4g}: there the floor of eq. 27 wins and the fastest pole "
+                         f"leaves the sampling rule (|s| <= 2 pi f_s / 30 = {gains.omega_max:.4g} rad/s)"))
+    if problems and not settings.allow_kappa_over_cap:
+        where, reason = problems[0]
+        raise InputError(where, "; ".join(r for _, r in problems) + " (allow_kappa_over_cap: true accepts it)")
+    warnings += [reason for _, reason in problems]
+    return rho_max
 
 
 def _box_vertex(model: RobotModel, rng: np.random.Generator):
@@ -296,9 +342,13 @@ class NominalFriction:
     r = |f_c| |sign(qd) - tanh(qd / smoothing)| on its difference to the model's own friction.
 
     A Coulomb step on a noisy velocity would chatter by +-f_c around qd = 0 (7 N m on the IMPROV
-    joints), so n0 uses the smooth version. The difference is known exactly and is part of the
-    perturbation w of eq. 10 (the bound's nominal uses sign(qd)), so it is added to rho: eq. 27's
-    guarantee is kept. Other friction models (the Panda's sigmoid) are smooth and used as they are."""
+    joints), so n0 uses the smooth version. The difference at the measured velocity is known and is
+    part of the perturbation w of eq. 10 (the bound's nominal uses sign(qd)), so it is added to rho.
+    What eq. 27 then guarantees is conditional on the measurement: the bound (``shared.bounds``)
+    covers the friction mismatch for true velocities within ``velocity_noise_sigmas`` sigma_qd of
+    the measured one (a Coulomb reversal inside that band: up to 2 |f_c|), not beyond; the
+    Coriolis and centrifugal terms are taken at the measured velocity. Other friction models (the
+    Panda's sigmoid) are smooth and used as they are."""
 
     viscous: np.ndarray  # (n,) viscous coefficient of the viscous-Coulomb joints, 0 elsewhere
     coulomb: np.ndarray  # (n,) Coulomb coefficient of the viscous-Coulomb joints, 0 elsewhere
@@ -331,6 +381,17 @@ class NominalFriction:
             tau[joints] += FRICTION_MODELS[kind].evaluate(params, qd[joints])
         return tau, residual
 
+    def correction(self, qd: np.ndarray):
+        """(f_c (tanh(qd / smoothing) - sign(qd)), r): what n0 adds to the model's own friction
+        (the bound's ``nominal_and_rho``), and the residual r as in ``__call__``."""
+        # eq. 6: the smoothed Coulomb term of f0; eqs. 10, 13: r enlarges the perturbation bound
+        corr = np.tanh(qd / self.smoothing)
+        corr -= np.sign(qd)
+        corr *= self.coulomb
+        residual = np.abs(corr)
+        residual += self.rounding
+        return corr, residual
+
 
 # ---------------------------------------------------------------------------------------------
 # Controllers
@@ -360,6 +421,8 @@ class Controller:
         self._limit_neg = -gains.integral_limit
         self._tau_max = model.limits.torque.astype(float)
         self.max_step = model.limits.torque_rate * self._dt  # (n,) N m per command; inf: no rate limit
+        self._rate_limited = bool(np.isfinite(self.max_step).any())
+        self._step_neg = -self.max_step
         self._applied = np.zeros(n)  # the last command (the rate limit's start)
         self._lo, self._hi = np.empty(n), np.empty(n)
         self._bound_method = settings.bound_method if deployment.bound is not None else ""
@@ -384,26 +447,34 @@ class Controller:
         """The rate limit starts from ``tau`` (the command the plant applies now: bumpless switch)."""
         self._applied[:] = tau
 
-    def _rate_limit(self, tau: np.ndarray, flags: list) -> np.ndarray:
+    def _rate_limit(self, tau: np.ndarray, flags: list) -> np.ndarray | None:
         """(in place) ``tau`` within max_step of the last command, then within the torque limits
-        (which win); the cut per joint (N m) is returned in a scratch array."""
+        (which win); the cut per joint (N m) is returned in a scratch array (None: no rate limit)."""
         # eq. 4: the input u a plant really applies, bounded in value and in rate
-        lo, hi = self._lo, self._hi
-        np.subtract(self._applied, self.max_step, out=lo)
-        np.add(self._applied, self.max_step, out=hi)
-        np.subtract(tau, np.clip(tau, lo, hi, out=hi), out=lo)  # lo: the cut
-        if lo.any():
-            flags.append("rate_limited")
-            tau -= lo
-            np.minimum(tau, self._tau_max, out=tau)
-            np.maximum(tau, -self._tau_max, out=tau)
+        change, cut = self._lo, self._hi
+        if not self._rate_limited or (np.abs(np.subtract(tau, self._applied, out=change), out=cut)
+                                      <= self.max_step).all():
+            self._applied[:] = tau
+            return None
+        np.maximum(change, self._step_neg, out=cut)
+        np.minimum(cut, self.max_step, out=cut)
+        np.subtract(change, cut, out=cut)  # the cut: the change beyond +-max_step
+        flags.append("rate_limited")
+        tau -= cut
+        np.minimum(tau, self._tau_max, out=tau)
+        np.maximum(tau, -self._tau_max, out=tau)
         self._applied[:] = tau
-        return lo
+        return cut
 
     @property
     def integral(self) -> np.ndarray:
         """A copy of the current integral of e (rad s)."""
         return self._integral.copy()
+
+    @property
+    def y(self) -> np.ndarray:
+        """A copy of the last y of eq. 7 (the acceleration the bound was evaluated at)."""
+        return self._y.copy()
 
     def step(self, q, qd, ref: Reference) -> StepResult:
         """One control cycle: torque for the measured (q, qd) and the reference."""
@@ -415,7 +486,7 @@ class Controller:
         except (ValueError, TypeError):
             raise InputError("controller.step", f"q, qd and the reference q, qd, qdd must be {n} numbers "
                                                 "each") from None
-        if not np.isfinite(x).all():
+        if not math.isfinite(x.sum()):  # a non-finite input (or one so large that the sum overflows)
             return self._safe(x)
         flags = []
         q, qd, xi, y, tmp = x[0], x[1], self._xi, self._y, self._tmp
@@ -429,12 +500,10 @@ class Controller:
         # eq. 7: y = qdd_d + K_D de + K_P e + K_I int e
         np.dot(self._pid, xi, out=y)
         y += x[4]
-        # eq. 6 without nu: M0(q) y + c0 + g0 (Pinocchio, armature included) + f0(qd)
-        friction, residual = self._friction(qd)
-        tau = pin.rnea(self._pm, self._data, q, qd, y)
-        tau += friction
         try:
-            u_r, kappa_c, kappa_eff, rho_norm = self._robust(q, qd, y, xi, residual, flags)
+            # eq. 6: M0(q) y + c0 + g0 (armature included) + f0(qd), and the robust term
+            tau, rho = self._nominal(q, qd, y)
+            u_r, kappa_c, kappa_eff, rho_norm, xi_bound = self._robust(q, xi, rho, flags)
         except InputError:  # the bound refuses a non-finite y (finite but absurdly large input)
             return self._safe(x)
         tau += u_r
@@ -464,11 +533,16 @@ class Controller:
         psd = self._after(u_r, rho_norm, x[3], flags)
         e = xi[1]
         return StepResult(tau, u_r, Diagnostics(kappa_c, kappa_eff, rho_norm, psd, math.sqrt(e @ e),
-                                                self._bound_method, tuple(flags)))
+                                                self._bound_method, tuple(flags), xi_bound))
 
-    def _robust(self, q, qd, y, xi, residual, flags):
-        """(u_r, kappa_C, kappa_eff, rho-norm) of the robust term: none for the plain ID-PID."""
-        return np.zeros(self.n), 0.0, 0.0, 0.0
+    def _nominal(self, q, qd, y):
+        """(M0(q) y + c0 + g0 + f0(qd), rho or None): Pinocchio's RNEA and the smoothed friction."""
+        tau = pin.rnea(self._pm, self._data, q, qd, y) + self._friction(qd)[0]
+        return tau, None
+
+    def _robust(self, q, xi, rho, flags):
+        """(u_r, kappa_C, kappa_eff, rho-norm, xi bound) of the robust term: none for the plain ID-PID."""
+        return np.zeros(self.n), 0.0, 0.0, 0.0, 0.0
 
     def _after(self, u_r, rho_norm, reference_qd, flags) -> float | None:
         """End-of-cycle bookkeeping (the tuner); returns the last PSD value."""
@@ -492,7 +566,7 @@ class Controller:
         self._rate_limit(tau, flags)
         kappa = self._kappa_c()
         return StepResult(tau, np.zeros(self.n), Diagnostics(kappa, kappa, 0.0, self._last_psd(), 0.0,
-                                                             self._bound_method, tuple(flags)))
+                                                             self._bound_method, tuple(flags), 0.0))
 
     def _kappa_c(self) -> float:
         return 0.0
@@ -506,7 +580,9 @@ class IdPidController(Controller):
 
 
 class RobustController(Controller):
-    """The proposed controller: u_r = kappa_eff z, z_i = M0_ii(q) (P_unit[-1] . xi_i) (eqs. 15-16, 26-27)."""
+    """The proposed controller: u_r = kappa_eff z, z_i = m_i (P_unit[-1] . xi_i) with the constant
+    weights m_i = gains.q_diag, so that P = blockdiag(m_i P_unit) is one matrix for every q (eqs.
+    15-17, 26-27)."""
 
     robust_term = True
 
@@ -515,31 +591,45 @@ class RobustController(Controller):
         self.tuner = KappaTuner(deployment.model.dof, rate_hz=s.rate_hz, window=s.tuner_window,
                                 gain=s.tuner_lambda, sigma_u_min=s.sigma_u_min, sigma_u_max=s.sigma_u_max,
                                 cutoff_hz=s.psd_cutoff_hz, pause_speed=s.tuner_pause_speed,
-                                kappa_init=g.kappa_init, kappa_max=g.kappa_max)
+                                kappa_init=g.kappa_init, kappa_max=g.kappa_max, psd=s.tuner_psd)
         super().__init__(deployment)
+        self._bound = deployment.bound
+        self._q_diag = g.q_diag
+        self._xi_factor = deployment.xi_bound_factor
+        # 1 + ||rho|| rounded up: the n-term dot product and the square root (eq. 27 to the last bit)
+        self._floor_scale = 1.0 + (self.n + 4) * np.finfo(float).eps
+        coulomb = deployment.friction.coulomb.any()
+        self._correction = deployment.friction.correction if coulomb else None
 
     def reset(self) -> None:
         super().reset()
         self.tuner.reset()
 
-    def _robust(self, q, qd, y, xi, residual, flags):
-        # eq. 11 at (q, qd, y) every cycle, plus the friction-smoothing residual (NominalFriction)
-        rho = self.deployment.bound.rho(q, qd, y)
+    def _nominal(self, q, qd, y):
+        # eq. 12: tau_0 and rho from one regressor, plus the friction-smoothing residual (NominalFriction)
+        tau0, rho = self._bound.nominal_and_rho(q, qd, y)
+        if self._correction is None:
+            return tau0.copy(), rho
+        corr, residual = self._correction(qd)
         rho += residual
+        return tau0 + corr, rho
+
+    def _robust(self, q, xi, rho, flags):
         rho_norm = math.sqrt(rho @ rho)
         kappa_c = self.tuner.kappa
         # eq. 27: kappa_eff = max(kappa_C, 1 + ||rho||)
-        kappa_eff = 1.0 + rho_norm
+        kappa_eff = (1.0 + rho_norm) * self._floor_scale
         if kappa_c >= kappa_eff:
             kappa_eff = kappa_c
         else:
             flags.append("kappa_floor")
-        # eqs. 15-16: z = B^T P xi with P_i = M0_ii(q) P_unit (Q scaled by diag M0, end of III.A)
+        # eqs. 15-16: z = B^T P xi with the constant P = blockdiag(m_i P_unit) (Q_i = m_i Q_unit)
         z = self._z
         np.dot(self._p3, xi, out=z)
-        z *= np.diagonal(pin.crba(self._pm, self._data, q))
+        z *= self._q_diag
         # eqs. 19, 26: u = ... - nu_ID with nu_ID = -kappa z, i.e. u_r = +kappa_eff z (makes dV/dt < 0)
-        return z * kappa_eff, kappa_c, kappa_eff, rho_norm
+        # eq. 22 at this cycle: ||xi|| ultimately within C ||rho|| / kappa_eff
+        return z * kappa_eff, kappa_c, kappa_eff, rho_norm, self._xi_factor * rho_norm / kappa_eff
 
     def _after(self, u_r, rho_norm, reference_qd, flags):
         self.tuner.push(u_r, rho_norm, math.sqrt(reference_qd @ reference_qd))
@@ -560,7 +650,7 @@ class ClassicalController(Controller):
 
     robust_term = True
 
-    def _robust(self, q, qd, y, xi, residual, flags):
+    def _robust(self, q, xi, rho, flags):
         # Siciliano et al. 2010 eq. 8.5.3 (Bascetta & Rocco 2010): w = rho_c z / ||z|| (z / epsilon inside)
         c = self.deployment.classical
         flat = xi.reshape(-1)
@@ -568,7 +658,7 @@ class ClassicalController(Controller):
                  + c.inverse_inertia_max * c.perturbation_max) / (1.0 - c.alpha)
         z = self._p3 @ xi
         w = z * (rho_c / max(math.sqrt(z @ z), c.boundary_layer))
-        return mass_matrix(self._pm, self._data, q) @ w, 0.0, 0.0, rho_c
+        return mass_matrix(self._pm, self._data, q) @ w, 0.0, 0.0, rho_c, 0.0
 
 
 _CLASSES = {"robust": RobustController, "id_pid": IdPidController, "classical": ClassicalController}

@@ -98,10 +98,12 @@ def prepare(spec: DeploymentSpec, deployment: Deployment) -> Active:
 class ControlCycle:
     """One robot's control cycle. Not thread-safe: the caller serialises the calls."""
 
-    def __init__(self, named: dict, clock: str = "realtime"):
+    def __init__(self, named: dict, clock: str = "realtime", timer=None):
         if clock not in CLOCKS:
             raise InputError("--clock", f"must be one of {list(CLOCKS)}, got {clock!r}")
         self.named = named  # shared.motion.scenario_trajectories()
+        self.timer = timer  # optional clock (stage timing): each command's step_s and guard_s are measured on it
+        self.step_s = self.guard_s = 0.0
         self.realtime = clock == "realtime"
         self.active: Active | None = None
         self.cycles = 0
@@ -157,6 +159,7 @@ class ControlCycle:
         """The deployment could not be built (or its message not read): keep the active one."""
         active = self.active
         self.flag("deployment_rejected")
+        self.drop("deployment_refused")
         kept = active.id if active else None
         self.notes.append(("deployment", f"deployment {deployment_id!r} refused, keeping {kept!r}: {reason}"))
         if active is not None:
@@ -277,12 +280,17 @@ class ControlCycle:
             self.drop("skipped", state.seq - self.last_seq - 1)  # superseded, or lost on the bus
         elif self.realtime and self.last_seq is not None and now - self.last_arrival > DEADLINE_PERIODS * active.period:
             self.missed_deadlines += 1
+        timer = self.timer
+        t0 = timer() if timer else 0.0
         ref = self._reference(state, active)
         result = active.controller.step(state.q, state.qd, ref)
+        t1 = timer() if timer else 0.0
         try:  # the final guard: finite, within the torque limits and the rate from the last command
             tau = guard_torque(result.tau, self._last_tau, active.model.limits.torque, active.max_step)
         except InputError as e:
             raise RuntimeError(f"controller produced an invalid torque {result.tau}: {e}") from None  # never sent
+        if timer:
+            self.step_s, self.guard_s = t1 - t0, timer() - t1
         if "rate_limited" in result.diagnostics.flags:
             self.rate_limited += 1
         self._last_tau = tau
@@ -395,4 +403,4 @@ class ControlCycle:
             missed_deadlines=self.missed_deadlines, cycles=self.cycles, dropped=dict(self.dropped),
             flags=sorted(events | set(d.flags if d else ())), dof=active.model.dof if active else 0,
             q=q if len(q) == len(q_d) else [], q_d=q_d if len(q) == len(q_d) else [],
-            rate_limited=self.rate_limited)
+            rate_limited=self.rate_limited, xi_bound=d.xi_bound if d else 0.0)

@@ -25,8 +25,8 @@ from .messages import DeploymentMsg
 from .model import RobotModel, build_model, model_for
 from .plant_spec import PlantSpec
 
-DESIGN_VERSION = 1
-_GAIN_ARRAYS = ("kp", "ki", "kd", "p_unit", "integral_limit")
+DESIGN_VERSION = 2  # 2: constant Q weights q_diag, lambda_min_min, omega_requested; design warnings
+_GAIN_ARRAYS = ("kp", "ki", "kd", "p_unit", "integral_limit", "q_diag")
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,7 +116,8 @@ def design_of(deployment: Deployment, digest: str) -> dict:
              for f in fields(Gains) if f.name != "mc_curve"}
     c = deployment.classical
     classical = None if c is None else {f.name: float(getattr(c, f.name)) for f in fields(ClassicalConstants)}
-    return {"version": DESIGN_VERSION, "digest": digest, "gains": gains, "classical": classical}
+    return {"version": DESIGN_VERSION, "digest": digest, "gains": gains, "classical": classical,
+            "warnings": list(deployment.warnings), "xi_bound": deployment.xi_bound}
 
 
 def _gains_from(d: dict, where: str) -> Gains:
@@ -142,7 +143,7 @@ def build_deployment(spec: DeploymentSpec) -> Deployment:
                                             "settings, uncertainty or the library's files differ)")
     gains = _gains_from(d.get("gains") or {}, where)
     n = spec.model.dof
-    if any(getattr(gains, name).shape != (n,) for name in ("kp", "ki", "kd", "integral_limit")):
+    if any(getattr(gains, name).shape != (n,) for name in ("kp", "ki", "kd", "integral_limit", "q_diag")):
         raise InputError(f"{where}.gains", f"needs {n} values per joint gain")
     classical = None
     if spec.settings.controller == "classical":

@@ -18,6 +18,9 @@ from .model import RobotModel
 # Sampling-rate rule of thumb (paper end of III.C, Astrom & Wittenmark ch. 3): closed-loop bandwidth
 # at most f_s / 30.
 BANDWIDTH_FRACTION = 30.0
+# Floor on the diagonal weights of Q and on the M0_ii of the integral clamp, relative to lambda_M,max:
+# a near-massless link (no armature) keeps a finite clamp and a positive definite P.
+INERTIA_FLOOR = 1e-6
 
 
 @dataclass(frozen=True, eq=False)
@@ -35,10 +38,23 @@ class Gains:
     p_unit: np.ndarray  # (3, 3) PID / (2, 2) PD: A1^T P + P A1 = -q_scale Q_unit (scaled_weights), per joint
     mc_curve: np.ndarray  # (samples,) running max of lambda_max(M0(q)) (paper Fig. 3)
     integral_limit: np.ndarray  # (n,) rad s, anti-windup clamp on |int e_i| (0 for PD)
+    q_diag: np.ndarray  # (n,) constant weights m_i of Q (and P): min over the Monte Carlo of M0_ii(q), floored
+    lambda_min_min: float  # min over the Monte Carlo of lambda_min(M0(q)), armature included
+    omega_requested: float  # rad/s, the pole eq. 24 asks for (above omega_max: capped, kappa_max = 0)
 
     @property
     def integral(self) -> bool:
         return self.p_unit.shape[0] == 3
+
+    def ultimate_bound_factor(self, eta: float) -> float:
+        """C with ||xi|| <= C ||rho|| / kappa_eff: eq. 22 for P = blockdiag(m_i P_unit), lambda_M =
+        eta lambda_M,max, lambda_m = lambda_min_min / eta and kappa_P ||rho|| + phi_P = kappa_eff."""
+        # eq. 22: lambda_M / (kappa_P lambda_m sigma_min(B^T P)) sqrt(lambda_max(P) / lambda_min(P))
+        eig = np.linalg.eigvalsh(self.p_unit)
+        m = self.q_diag
+        sigma_min = float(m.min() * np.linalg.norm(self.p_unit[-1]))  # B^T P = blockdiag(m_i P_unit[-1])
+        cond = float(m.max() * eig[-1] / (m.min() * eig[0]))
+        return eta * eta * self.lambda_m_max / (self.lambda_min_min * sigma_min) * math.sqrt(cond)
 
 
 def sample_configurations(model: RobotModel, samples: int, seed: int) -> np.ndarray:
@@ -143,7 +159,7 @@ def noise_matched_scale(p_unit: np.ndarray, m0_diag_max: float, sigma_qd: float,
     """The overall scale of Q that the paper leaves free (P scales with it, and kappa_C inversely).
 
     Chosen so that at kappa_init the robust torque's predicted velocity-noise level,
-    kappa_init · max M0_ii · p_33 · sigma_qd (u_r = kappa M0_ii (... + p_33 de), white noise above the
+    kappa_init · max m_i · p_33 · sigma_qd (u_r = kappa m_i (... + p_33 de), white noise above the
     closed-loop bandwidth), is half of sigma_u,min: the tuner starts a factor 4 in PSD below the band
     of eq. 31 and rises into it, whatever the assembly, instead of starting orders of magnitude away."""
     # eqs. 26, 30, 31: PSD(kappa z) = 2 sigma^2 T_s with sigma = kappa M0_ii p33 sigma_qd
@@ -157,18 +173,25 @@ def automatic_gains(model: RobotModel, *, rate_hz: float, sigma_u_min: float, si
     """All deployment-time gains of Sec. III.B and the caps of III.C (``q_weight``: see
     ``scaled_weights``; ``q_scale``: the overall scale of Q, None for ``noise_matched_scale``).
     ``integral_limit`` (rad s) clamps |int e_i|; None: per joint tau_max,i / (K_I min_q M0_ii(q))
-    over the Monte Carlo, so that the integral action alone can just reach the torque limit."""
+    over the Monte Carlo, so that the integral action alone can just reach the torque limit.
+
+    Q is constant per deployment, as eqs. 17-22 assume: Q_i = m_i Q_unit with m_i = min over the Monte
+    Carlo of M0_ii(q) (floored at INERTIA_FLOOR lambda_M,max), so P = blockdiag(m_i P_unit). The
+    minimum (not the maximum) keeps the sampling rule: on joint i the robust term adds kappa m_i /
+    M0_ii(q) <= kappa times P_unit's row to the decoupled loop, so kappa_max holds at every sampled q."""
     # eq. 24: K_D = sigma_u,max / (sigma_e' * eta * lambda_M,max) * I, then coincident poles
     masses = mass_matrix_samples(model, samples, seed)
-    curve = np.maximum.accumulate(np.linalg.eigvalsh(masses)[:, -1])
+    eigenvalues = np.linalg.eigvalsh(masses)
+    curve = np.maximum.accumulate(eigenvalues[:, -1])
     lambda_m_max = float(curve[-1])
     kd_target = sigma_u_max / (sigma_qd * eta * lambda_m_max)
     omega_max = sampling_cap(rate_hz)
     kp, ki, kd, omega = pole_placement(kd_target, omega_max, integral)
     p_unit = lyapunov_unit(kp, ki, kd, scaled_weights(q_weight, omega, integral), integral)
-    m0_diag = masses.diagonal(axis1=1, axis2=2)
+    # end of III.A: Q diagonal proportional to M0_ii, here its Monte Carlo minimum (constant P, eq. 17)
+    m0_min = np.maximum(masses.diagonal(axis1=1, axis2=2).min(axis=0), INERTIA_FLOOR * lambda_m_max)
     scale = q_scale if q_scale is not None else noise_matched_scale(
-        p_unit, float(m0_diag.max()), sigma_qd, kappa_init, sigma_u_min)
+        p_unit, float(m0_min.max()), sigma_qd, kappa_init, sigma_u_min)
     p_unit = scale * p_unit  # eq. 16 is linear: Q -> s Q gives P -> s P
     kappa_max = robust_gain_cap(p_unit, kp, ki, kd, omega_max)
     n = model.dof
@@ -176,9 +199,11 @@ def automatic_gains(model: RobotModel, *, rate_hz: float, sigma_u_min: float, si
         limit = np.full(n, float(integral_limit))
     elif integral:
         # anti-windup: the integral action alone may reach the torque limit, K_I M0_ii int e_i <= tau_max,i
-        limit = model.limits.torque / (ki * m0_diag.min(axis=0))
+        limit = model.limits.torque / (ki * m0_min)
     else:
         limit = np.zeros(n)
     return Gains(kp=np.full(n, kp), ki=np.full(n, ki), kd=np.full(n, kd), omega=omega, omega_max=omega_max,
                  lambda_m_max=lambda_m_max, kappa_init=min(float(kappa_init), kappa_max), kappa_max=kappa_max,
-                 p_unit=p_unit, mc_curve=curve, integral_limit=limit)
+                 p_unit=p_unit, mc_curve=curve, integral_limit=limit, q_diag=m0_min,
+                 lambda_min_min=float(eigenvalues[:, 0].min()),
+                 omega_requested=kd_target / (3 if integral else 2))

@@ -21,12 +21,20 @@ class Keys:
     reference: str  # ReferenceSetpoint, streamed by any client
     trajectory: str  # TrajectoryRequest, config_api -> controller
     resume: str  # ResumeRequest, operator (mrrctl resume) -> plant: leave the safe state
+    topology: str  # Topology, plant -> config_api (answered to queries): the chain the plant detects
+    reconfigure: str  # ReconfigureRequest, operator (mrrctl plant reconfigure) -> simulated plant
 
     def alive(self, service: str) -> str:
         """Liveliness token key of one service of this robot."""
         if service not in SERVICES:
             raise InputError("keys.alive", f"unknown service {service!r}; known: {list(SERVICES)}")
         return f"{self.root}/alive/{service}"
+
+    def stages(self, service: str) -> str:
+        """Key of one service's stage timings (answered to queries when MRRCTL_STAGES=1; services/stages.py)."""
+        if service not in SERVICES:
+            raise InputError("keys.stages", f"unknown service {service!r}; known: {list(SERVICES)}")
+        return f"{self.root}/stages/{service}"
 
     @property
     def alive_any(self) -> str:
@@ -43,4 +51,5 @@ def check_robot_name(robot) -> str:
 def robot_keys(robot: str) -> Keys:
     root = f"mrrctl/{check_robot_name(robot)}"
     return Keys(robot, root, f"{root}/state", f"{root}/command", f"{root}/diagnostics",
-                f"{root}/deployment", f"{root}/reference", f"{root}/trajectory", f"{root}/resume")
+                f"{root}/deployment", f"{root}/reference", f"{root}/trajectory", f"{root}/resume",
+                f"{root}/topology", f"{root}/reconfigure")

@@ -230,6 +230,9 @@ def bounded_body(body: Body, spec: dict, where: str) -> Body:
     rel, floor, absolute = spec["relative"], spec["com_floor_m"], spec["absolute"]
     m = float(body.mass.nominal)
     mass = _absolute(absolute, f"{body.id}.mass", m, where, Interval.relative(m, rel["mass"]))
+    if mass.lo < 0:  # eq. 5 merges masses: a negative lower bound would admit a negative link mass
+        raise InputError(f"{where}: {body.id}.mass", f"lower bound {float(mass.lo):g} kg is negative; a mass "
+                                                     "interval must lie in [0, inf)")
     com_lo, com_hi = np.empty(3), np.empty(3)
     for k, axis in enumerate("xyz"):
         c = float(body.com.nominal[k])

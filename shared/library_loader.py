@@ -28,14 +28,17 @@ def load_library(ref: str | Path, relative_to: Path | None = None) -> ModuleLibr
     where = f"library {str(ref)!r}"
     if path.is_dir():
         desc = _read_json(path / "library.json", where)
-        check_keys(desc, {"name", "format", "file", "uncertainty", "gravity", "description", "licence"}, where)
+        check_keys(desc, {"name", "format", "file", "uncertainty", "gravity", "description", "licence",
+                          "locked_joints", "tip_link"}, where)
         data_path = path / desc.get("file", "modules.json")
         fmt = desc.get("format", "timor")
         unc_path = path / desc["uncertainty"] if "uncertainty" in desc else None
         name = desc.get("name", path.name)
         gravity = desc.get("gravity")
+        if fmt != "urdf" and ({"locked_joints", "tip_link"} & set(desc)):
+            raise InputError(where, "locked_joints and tip_link apply to the 'urdf' format only")
     else:
-        data_path, fmt, name, gravity = path, "timor", path.stem, None
+        desc, data_path, fmt, name, gravity = {}, path, "timor", path.stem, None
         unc_path = path.parent / "uncertainty.json"
         unc_path = unc_path if unc_path.exists() else None
     if fmt == "timor":
@@ -50,8 +53,12 @@ def load_library(ref: str | Path, relative_to: Path | None = None) -> ModuleLibr
             text = data_path.read_text()
         except OSError as e:
             raise InputError(where, f"cannot read {data_path}: {e.strerror}") from None
-        modules, urdf_gravity = parse_urdf(text, name)
-        gravity = gravity if gravity is not None else urdf_gravity
+        tip = desc.get("tip_link")
+        if tip is not None and not isinstance(tip, str):
+            raise InputError(f"{where}.tip_link", f"must be a link name, got {tip!r}")
+        chain = parse_urdf(text, name, desc.get("locked_joints"), tip)  # its faults name library.json's fields
+        modules = chain.modules
+        gravity = gravity if gravity is not None else chain.gravity
     else:
         raise InputError(f"{where}.format", f"unknown library format {fmt!r}; known: 'timor', 'dh', 'urdf'")
     if unc_path is None:

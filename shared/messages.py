@@ -7,18 +7,22 @@ size, well-formedness, version, type, every field's type, array lengths and fini
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
 
 from .errors import InputError
+from .ranges import TRAJECTORY_RANGES
 
 VERSION = 1
 MAX_BYTES = 64 * 1024
 MAX_DEPLOYMENT_BYTES = 1024 * 1024
 MAX_STRING = 256
 MAX_NESTING = 32
+MAX_MODULES = 200  # module IDs in one chain (an assembly's limit)
+_LIBRARY_NAME = re.compile(r"[A-Za-z0-9_-]{0,64}")
 MODES = ("idle", "hold", "trajectory", "move", "stream", "fault")
 TRAJECTORY_KINDS = ("named", "move", "hold")
 # the plant's command input: "ok" (commands applied), "waiting" (deployed, no command yet: brakes on),
@@ -86,6 +90,7 @@ class Diagnostics:
     q: list[float]  # measured, last cycle ([] while idle)
     q_d: list[float]  # desired, last cycle
     rate_limited: int = 0  # cycles whose command the torque-rate limit changed (optional on the wire)
+    xi_bound: float = 0.0  # eq. 22 at the last cycle: the ultimate bound on ||xi|| (optional on the wire)
 
 
 @dataclass(frozen=True)
@@ -97,6 +102,26 @@ class DeploymentMsg:
     created: float = 0.0
     uncertainty: dict | None = None  # an uncertainty side file replacing the library's (optional on the wire)
     design: dict | None = None  # the controller design made once by the publisher (shared.deployment; optional)
+
+
+@dataclass(frozen=True)
+class Topology:
+    """The chain a plant detects (key ``Keys.topology``): its module IDs in order, base first, and their
+    library; ``seq`` counts the plant's detections (from 1), ``time`` is when (Unix time, s)."""
+
+    seq: int
+    time: float
+    library: str
+    modules: list[str]
+    source: str = ""  # which adapter detected it (plant_sim, franka, ros2); optional on the wire
+
+
+@dataclass(frozen=True)
+class ReconfigureRequest:
+    """Swap a simulated plant's chain (key ``Keys.reconfigure``, ``mrrctl plant reconfigure``)."""
+
+    modules: list[str]
+    library: str = ""  # "": the library of the chain it replaces
 
 
 class _Bad(Exception):
@@ -223,6 +248,25 @@ def _defaulted(check, default):
     return defaulted
 
 
+def _module_ids(v, path) -> list[str]:
+    if type(v) is not list or not 0 < len(v) <= MAX_MODULES:
+        got = f"{len(v)} entries" if type(v) is list else type(v).__name__
+        raise _Bad(path, f"must be a list of 1 to {MAX_MODULES} module IDs, got {got}")
+    ids = _strings(v, path)
+    for k, m in enumerate(ids):
+        if not m:
+            raise _Bad(f"{path}[{k}]", "must not be empty")
+    return ids
+
+
+def _library_name(v, path):
+    """A library by name (deploy/libraries/<name>), never a path: "" or 1-64 of A-Z a-z 0-9 _ -."""
+    if type(v) is not str or not _LIBRARY_NAME.fullmatch(v):
+        raise _Bad(path, f"must be a library name of at most 64 characters from A-Z a-z 0-9 _ -, got {v!r}"
+                   [:MAX_STRING])
+    return v
+
+
 def _plant_status(v, path):
     if type(v) is not str or v not in PLANT_STATUSES:
         raise _Bad(path, f"{v!r} is not one of {list(PLANT_STATUSES)}")
@@ -240,8 +284,13 @@ def _check_trajectory(v: dict):
         raise _Bad("name", "required for kind 'named'")
     if kind == "move" and v["target"] is None:
         raise _Bad("target", "required for kind 'move'")
-    if v["duration_s"] is not None and v["duration_s"] <= 0:
-        raise _Bad("duration_s", f"must be positive, got {v['duration_s']!r}")
+    try:  # the ranges of shared.ranges, as the API checks them
+        if v["duration_s"] is not None:
+            TRAJECTORY_RANGES["duration_s"].check(v["duration_s"], "duration_s")
+        for k, q in enumerate(v["target"] or ()):
+            TRAJECTORY_RANGES["target"].check(q, f"target[{k}]")
+    except InputError as e:
+        raise _Bad(e.where, e.reason) from None
 
 
 def _check_diagnostics(v: dict):
@@ -250,6 +299,13 @@ def _check_diagnostics(v: dict):
     for name in ("q", "q_d"):  # empty before the first cycle of a deployment
         if v[name] and len(v[name]) != v["dof"]:
             raise _Bad(name, f"length {len(v[name])} does not match dof = {v['dof']}")
+
+
+def _check_topology(v: dict):
+    if not v["library"]:
+        raise _Bad("library", "must not be empty")
+    if v["time"] <= 0:
+        raise _Bad("time", f"must be a positive Unix time, got {v['time']!r}")
 
 
 def _check_deployment(v: dict):
@@ -287,9 +343,14 @@ _SPECS = {
         ("rho_norm", _float), ("psd_max", _optional(_float)), ("error_norm", _float), ("loop_us_p50", _float),
         ("loop_us_p99", _float), ("missed_deadlines", _count), ("cycles", _count), ("dropped", _counts),
         ("flags", _strings), ("dof", _joint_count), ("q", _joint_values), ("q_d", _joint_values),
-        ("rate_limited", _defaulted(_count, 0))), ("q", "q_d"),
+        ("rate_limited", _defaulted(_count, 0)), ("xi_bound", _defaulted(_float, 0.0))), ("q", "q_d"),
         check=_check_diagnostics),
     ResumeRequest: _Spec("resume_request", (("reason", _defaulted(_str, "")),), ()),
+    Topology: _Spec("topology", (("seq", _count), ("time", _float), ("library", _library_name),
+                                 ("modules", _module_ids), ("source", _defaulted(_str, ""))), (),
+                    check=_check_topology),
+    ReconfigureRequest: _Spec("reconfigure_request", (("modules", _module_ids),
+                                                      ("library", _defaulted(_library_name, ""))), ()),
     DeploymentMsg: _Spec("deployment", (("id", _str), ("assembly", _map), ("settings", _map), ("plant", _map),
                                         ("created", _float), ("uncertainty", _defaulted(_optional(_map), None)),
                                         ("design", _defaulted(_optional(_map), None))),

@@ -6,8 +6,9 @@ import math
 from dataclasses import dataclass, field, fields
 
 from .errors import InputError
-from .library import ModelErrorSpec
-from .validation import check_keys, nonneg, number
+from .library import PARAMETER_CLASSES, ModelErrorSpec
+from .ranges import PLANT_RANGES
+from .validation import check_keys
 
 
 @dataclass(frozen=True)
@@ -28,26 +29,17 @@ class PlantSpec:
 
     def __post_init__(self):
         w = "plant"
-        if number(self.rate_hz, f"{w}.rate_hz") <= 0:
-            raise InputError(f"{w}.rate_hz", f"must be positive, got {self.rate_hz!r}")
-        if isinstance(self.substeps, bool) or not isinstance(self.substeps, int) or not 1 <= self.substeps <= 1000:
-            raise InputError(f"{w}.substeps", f"must be an integer in 1..1000, got {self.substeps!r}")
+        for name in ("rate_hz", "substeps", "seed", "sigma_q", "sigma_qd", "payload_kg", "disturbance_start_s",
+                     "watchdog_periods"):
+            PLANT_RANGES[name].check(getattr(self, name), f"{w}.{name}")
         if not isinstance(self.model_error, ModelErrorSpec):
             raise InputError(f"{w}.model_error", "must be a ModelErrorSpec")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise InputError(f"{w}.seed", f"must be a non-negative integer, got {self.seed!r}")
-        for name in ("sigma_q", "sigma_qd", "payload_kg"):
-            nonneg(getattr(self, name), f"{w}.{name}")
-        if isinstance(self.watchdog_periods, bool) or not isinstance(self.watchdog_periods, int) \
-                or self.watchdog_periods < 1:
-            raise InputError(f"{w}.watchdog_periods", f"must be a positive integer, got {self.watchdog_periods!r}")
-        start = self.disturbance_start_s
-        if isinstance(start, bool) or not isinstance(start, (int, float)) or math.isnan(start) or start < 0:
-            raise InputError(f"{w}.disturbance_start_s", f"must be a non-negative number or inf, got {start!r}")
+        for name in PARAMETER_CLASSES:
+            PLANT_RANGES["model_error"].check(getattr(self.model_error, name), f"{w}.model_error.{name}")
         if not isinstance(self.disturbance_nm, tuple):
             raise InputError(f"{w}.disturbance_nm", "must be a tuple of joint torques")
         for k, d in enumerate(self.disturbance_nm):
-            number(d, f"{w}.disturbance_nm[{k}]")
+            PLANT_RANGES["disturbance_nm"].check(d, f"{w}.disturbance_nm[{k}]")
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "plant") -> "PlantSpec":

@@ -1,10 +1,13 @@
 """MCAP recordings of a robot's bus traffic, for Foxglove: JSON messages with JSON schemas, one
-channel per bus key (``mrrctl/<robot>/state``, ``.../command``, ``.../diagnostics``).
+channel per bus key (``mrrctl/<robot>/state``, ``.../command``, ``.../diagnostics``), and the live
+view's channels (shared/live_view.py: joint states, transforms, robot description, plot-ready
+diagnostics), so that a recording opens with the layout of ``mrrctl view`` (deploy/foxglove/).
 
 ``Recorder`` is the writer, used by ``mrrctl record`` (live, from the bus) and ``mrrctl sim
---record`` (offline runs, ``record_scenario``). Log time is when the message was received (or
-simulated), publish time the message's own time: JointState.time, Diagnostics.time, and for a
-TorqueCommand the time of the state whose seq it echoes. Times are seconds; MCAP stores nanoseconds.
+--record`` (offline runs, ``record_scenario``: the runs one after another, each as a deployment).
+Log time is when the message was received (or simulated), publish time the message's own time:
+JointState.time, Diagnostics.time, and for a TorqueCommand the time of the state whose seq it
+echoes. Times are seconds; MCAP stores nanoseconds.
 """
 from __future__ import annotations
 
@@ -18,8 +21,10 @@ from pathlib import Path
 import numpy as np
 from mcap.writer import Writer
 
+from .deployment import DeploymentSpec, local_spec
 from .errors import InputError
 from .keys import robot_keys
+from .live_view import LiveView, Payload, ViewChannel
 from .messages import MODES, PLANT_STATUSES, Diagnostics, JointState, TorqueCommand
 from .plant import Plant
 from .simulation import Scenario, SimulationResult
@@ -28,6 +33,7 @@ PROFILE = ""  # no ROS profile: plain JSON messages
 SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 STATE_TIMES_KEPT = 4096  # recent state times per robot, for the publish time of the commands
 OFFLINE_DIAGNOSTICS_HZ = 50.0  # as the controller service publishes them
+RUN_GAP_S = 1.0  # between two offline runs of one recording
 _NUMBER = {"type": "number"}
 _NUMBERS = {"type": "array", "items": _NUMBER, "minItems": 1}
 _COUNT = {"type": "integer", "minimum": 0}
@@ -51,7 +57,7 @@ SCHEMAS = {
         "error_norm": _NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
         "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT},
         "flags": {"type": "array", "items": _STRING}, "dof": {"type": "integer", "minimum": 1},
-        "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT}),
+        "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT, "xi_bound": _NUMBER}),
 }
 _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnostics"}
 
@@ -76,8 +82,9 @@ def _ns(t: float, where: str) -> int:
 
 class Recorder:
     """One MCAP file. ``state``, ``command``, ``diagnostics`` add a message received at ``t`` (s);
-    ``robot`` (default: the recorder's) picks the channels, so one file can hold several robots or
-    runs. Not thread-safe: call from one thread (or under a lock)."""
+    ``robot`` (default: the recorder's) picks the bus-key channels, so one file can hold several
+    robots or runs; the live view's channels follow every message, the model of the last
+    ``deployment``. Not thread-safe: call from one thread (or under a lock)."""
 
     def __init__(self, path: str | Path, robot: str = "sim"):
         robot_keys(robot)  # validates the name
@@ -90,7 +97,10 @@ class Recorder:
                             for cls, s in SCHEMAS.items()}
         self._channels: dict[tuple[str, type], tuple[int, str]] = {}  # (robot, class) -> (id, topic)
         self._state_times: dict[str, OrderedDict] = {}
+        self._view = LiveView()
+        self._view_channels: dict[ViewChannel, int] = {}
         self.counts: dict[str, int] = {}  # messages per topic
+        self.bus_messages = 0  # on the bus-key channels
 
     def state(self, msg: JointState, t: float, robot: str | None = None) -> None:
         robot = robot or self.robot
@@ -99,13 +109,20 @@ class Recorder:
         if len(times) > STATE_TIMES_KEPT:
             times.popitem(last=False)
         self._add(msg, robot, t, msg.time)
+        self._write(self._view.state(msg, t))
 
     def command(self, msg: TorqueCommand, t: float, robot: str | None = None) -> None:
         robot = robot or self.robot
         self._add(msg, robot, t, self._state_times.get(robot, {}).get(msg.seq, t))
+        self._write(self._view.command(msg, t))
 
     def diagnostics(self, msg: Diagnostics, t: float, robot: str | None = None) -> None:
         self._add(msg, robot or self.robot, t, msg.time)
+        self._write(self._view.diagnostics(msg, t))
+
+    def deployment(self, spec: DeploymentSpec, t: float) -> None:
+        """The deployment active from ``t`` on: its robot description, joint names, transforms, band."""
+        self._write(self._view.deploy(spec, t))
 
     def close(self) -> None:
         if not self._file.closed:
@@ -129,6 +146,19 @@ class Recorder:
         self._writer.add_message(channel, log_time=_ns(log_time, where), data=message_json(msg),
                                  publish_time=_ns(publish_time, where), sequence=count & 0xFFFFFFFF)
         self.counts[topic] = count + 1
+        self.bus_messages += 1
+
+    def _write(self, payloads: list[Payload]) -> None:
+        for p in payloads:
+            c = p.channel
+            if c not in self._view_channels:
+                schema = self._writer.register_schema(c.schema_name, c.schema_encoding, c.schema)
+                self._view_channels[c] = self._writer.register_channel(c.topic, c.message_encoding, schema)
+            ns = _ns(p.time, f"recording {c.topic}")
+            count = self.counts.get(c.topic, 0)
+            self._writer.add_message(self._view_channels[c], log_time=ns, data=p.data, publish_time=ns,
+                                     sequence=count & 0xFFFFFFFF)
+            self.counts[c.topic] = count + 1
 
 
 # ---------------------------------------------------------------------------------------------
@@ -139,8 +169,10 @@ def run_robot_name(result: SimulationResult) -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "_", f"{result.assembly}-{result.controller}")[:64]
 
 
-def record_run(recorder: Recorder, result: SimulationResult, plant: Plant) -> str:
-    """Write one offline run as the bus would have carried it; returns its robot name.
+def record_run(recorder: Recorder, result: SimulationResult, plant: Plant, spec: DeploymentSpec,
+               start: float = 0.0) -> str:
+    """Write one offline run as the bus would have carried it, deployed as ``spec`` (the run's
+    deployment, id ``<assembly>/<controller>``) and logged from ``start`` (s) on; returns its robot name.
 
     The run keeps the true positions and the torques but not the measurements, so ``plant`` (a fresh
     Plant of the run's assembly and plant spec) replays the torques: the simulation is
@@ -150,6 +182,9 @@ def record_run(recorder: Recorder, result: SimulationResult, plant: Plant) -> st
     their loop times are the run's mean step time."""
     robot = run_robot_name(result)
     deployment_id = f"{result.assembly}/{result.controller}"
+    if spec.id != deployment_id:
+        raise InputError(f"recording run {deployment_id}", f"spec: deployment {spec.id!r} is not the run's")
+    recorder.deployment(spec, start)
     steps = result.t.size
     every = max(1, int(round(result.rate_hz / OFFLINE_DIAGNOSTICS_HZ)))
     step_us = 1e6 * result.wall_s / steps if steps else 0.0
@@ -157,12 +192,13 @@ def record_run(recorder: Recorder, result: SimulationResult, plant: Plant) -> st
     limited = np.cumsum(result.rate_limited)  # rate-limited cycles so far
     for k in range(steps):
         t = float(result.t[k])
+        log_t = start + t
         if not np.array_equal(plant.true_state()[0], result.q_true[k]):
             raise InputError(f"recording run {deployment_id}", f"the replayed plant departs from the run at t = {t} s "
                                                                 "(not the run's assembly or plant spec)")
         q, qd = plant.measure()
-        recorder.state(JointState(k + 1, t, q, qd, deployment_id), t, robot)
-        recorder.command(TorqueCommand(k + 1, result.tau[k], deployment_id), t, robot)
+        recorder.state(JointState(k + 1, t, q, qd, deployment_id), log_t, robot)
+        recorder.command(TorqueCommand(k + 1, result.tau[k], deployment_id), log_t, robot)
         if k % every == 0:
             updates = np.flatnonzero(result.tuner_t <= t)
             recorder.diagnostics(Diagnostics(
@@ -174,7 +210,7 @@ def record_run(recorder: Recorder, result: SimulationResult, plant: Plant) -> st
                 flags=[f for f, on in (("rate_limited", result.rate_limited[k]), ("saturated", result.saturated[k]))
                        if on],
                 dof=len(result.joint_names), q=q.tolist(), q_d=result.q_d[k].tolist(),
-                rate_limited=int(limited[k])), t, robot)
+                rate_limited=int(limited[k])), log_t, robot)
         plant.step(result.tau[k])
     return robot
 
@@ -182,10 +218,16 @@ def record_run(recorder: Recorder, result: SimulationResult, plant: Plant) -> st
 def record_scenario(path: str | Path, scenario: Scenario, results: list[SimulationResult],
                     seed: int | None = None) -> dict[str, int]:
     """One MCAP file with every run of ``scenario`` (``seed`` as given to run_scenario), each on its
-    own channels; returns the message counts per topic."""
-    spec = scenario.plant if seed is None else replace(scenario.plant, seed=seed)
+    own bus-key channels, one after another (``RUN_GAP_S`` apart), each a deployment on the live
+    view's channels; returns the message counts per topic."""
+    plant = scenario.plant if seed is None else replace(scenario.plant, seed=seed)
     assemblies = {a.name: a for a in scenario.assemblies}
+    start = 0.0
     with Recorder(path) as recorder:
         for result in results:
-            record_run(recorder, result, Plant(assemblies[result.assembly], spec))
+            assembly = assemblies[result.assembly]
+            spec = local_spec(f"{result.assembly}/{result.controller}", assembly,
+                              replace(scenario.control, controller=result.controller), plant)
+            record_run(recorder, result, Plant(assembly, plant), spec, start)
+            start += result.duration_s + RUN_GAP_S
         return dict(recorder.counts)

@@ -19,10 +19,11 @@ from .control import CONTROLLERS, ControlSettings, make_deployment
 from .cycle import ControlCycle, prepare
 from .deployment import local_spec
 from .errors import InputError
-from .library import ModuleLibrary
+from .bounds import make_bound
+from .library import ModuleLibrary, UncertaintySpec, make_library
 from .library_loader import load_library
 from .messages import JointState
-from .model import build_model
+from .model import RobotModel, build_model
 from .motion import list_scenarios, resolve_scenario
 from .plant import Plant
 from .plant_spec import PlantSpec
@@ -39,6 +40,7 @@ RECOVERY_MIN_TAIL_S = 1.0
 RECOVERY_FACTOR = 1.5
 PRE_DISTURBANCE_S = 5.0
 MAX_DELAY_CYCLES = 10
+RHO_SCALE = 10.0  # paper Fig. 9: 1 + ||rho_x10|| for the model errors increased 10 times
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +70,10 @@ class SimulationResult:
     psd_cutoff_hz: float
     disturbance_start_s: float
     wall_s: float  # wall time of the loop (the deployment's design time excluded)
+    # eq. 22 check (robust runs): ||xi|| with the controller's integral and the true e, de; its bound
+    xi_norm: np.ndarray | None = None  # (k,)
+    xi_bound: np.ndarray | None = None  # (k,) C ||rho|| / kappa_eff of that cycle
+    rho10_norm: np.ndarray | None = None  # (k,) ||rho|| for the model errors x10 (paper Fig. 9), same states
 
     @property
     def duration_s(self) -> float:
@@ -105,6 +111,9 @@ def run(assembly: Assembly, plant_spec: PlantSpec, settings: ControlSettings, tr
     cycle = ControlCycle({}, "lockstep")  # sim time: no deadlines to miss
     cycle.deploy(prepare(spec, make_deployment(model, settings, spec.id)))
     cycle.follow(trajectory)
+    robust = controller_kind == "robust"
+    bound10 = make_bound(scaled_uncertainty(assembly, library, RHO_SCALE), settings.bound_method,
+                         settings.disturbance_bound, settings.velocity_noise_sigmas * settings.sigma_qd) if robust else None
     gate = CommandGate(plant_spec.watchdog_periods)
     gate.deploy(plant_deployment(spec))
     plant = Plant(assembly, plant_spec, library)
@@ -116,13 +125,15 @@ def run(assembly: Assembly, plant_spec: PlantSpec, settings: ControlSettings, tr
     tau, tau_r = np.empty((steps, n)), np.empty((steps, n))
     kappa_c, kappa_eff, rho = np.empty(steps), np.empty(steps), np.empty(steps)
     saturated, rate_limited = np.empty(steps, bool), np.empty(steps, bool)
+    xi_norm, xi_bound, rho10 = np.zeros(steps), np.zeros(steps), np.zeros(steps)
+    qd_true = np.empty((steps, n))
     tuner_t, psd = [], []
     last_psd = None
     in_flight = collections.deque()  # commands on their way to the plant
     report_every = max(int(rate), 1)
     start = time.perf_counter()
     for k in range(steps):
-        q_true[k] = plant.true_state()[0]
+        q_true[k], qd_true[k] = plant.true_state()
         q, qd = plant.measure()
         gate.state_published(k + 1)
         state = JointState(k + 1, plant.time, q, qd, gate.echo_id, gate.status)
@@ -137,6 +148,11 @@ def run(assembly: Assembly, plant_spec: PlantSpec, settings: ControlSettings, tr
         d = step.diagnostics
         tau[k], tau_r[k], q_d[k] = plant.applied_torque, step.tau_robust, cycle.q_d
         kappa_c[k], kappa_eff[k], rho[k] = d.kappa_c, d.kappa_eff, d.rho_norm
+        if robust and "nonfinite_input" not in d.flags:
+            ctl = cycle.active.controller
+            xi_bound[k] = d.xi_bound
+            xi_norm[k] = float(np.linalg.norm(ctl.integral))  # the e, de parts are added after the loop
+            rho10[k] = float(np.linalg.norm(bound10.rho(q, qd, ctl.y) + ctl.deployment.friction(qd)[1]))
         saturated[k], rate_limited[k] = "saturated" in d.flags, "rate_limited" in d.flags
         # a tuner update is a new PSD value (the diagnostics repeat the last one in between)
         if d.psd_max is not None and d.psd_max != last_psd:
@@ -146,7 +162,10 @@ def run(assembly: Assembly, plant_spec: PlantSpec, settings: ControlSettings, tr
         if progress is not None and (k + 1) % report_every == 0:
             progress((k + 1) / rate)
     wall = time.perf_counter() - start
-    has_tuner = controller_kind == "robust"
+    has_tuner = robust
+    if robust:  # eq. 22's xi = (int e, e, de) with the true e and de (qd_d by differentiating q_d)
+        de = np.gradient(q_d, 1.0 / rate, axis=0) - qd_true
+        xi_norm = np.sqrt(xi_norm ** 2 + np.sum(np.square(q_d - q_true), axis=1) + np.sum(np.square(de), axis=1))
     band = (psd_noise_level(settings.sigma_u_min, rate), psd_noise_level(settings.sigma_u_max, rate)) \
         if has_tuner else None
     return SimulationResult(
@@ -155,7 +174,17 @@ def run(assembly: Assembly, plant_spec: PlantSpec, settings: ControlSettings, tr
         tau_robust=tau_r, kappa_c=kappa_c, kappa_eff=kappa_eff, rho_norm=rho, saturated=saturated,
         rate_limited=rate_limited, tuner_t=np.asarray(tuner_t), psd_max=np.asarray(psd), psd_band=band,
         psd_cutoff_hz=float(settings.psd_cutoff_hz),
-        disturbance_start_s=plant_spec.disturbance_start_s if plant_spec.disturbance_nm else math.inf, wall_s=wall)
+        disturbance_start_s=plant_spec.disturbance_start_s if plant_spec.disturbance_nm else math.inf, wall_s=wall,
+        xi_norm=xi_norm if robust else None, xi_bound=xi_bound if robust else None,
+        rho10_norm=rho10 if robust else None)
+
+
+def scaled_uncertainty(assembly: Assembly, library: ModuleLibrary, factor: float) -> RobotModel:
+    """The assembly's model with every relative bound (and the CoM floor) of the library times
+    ``factor`` (paper Fig. 9's "model errors x10"); module overrides are not scaled."""
+    u = library.uncertainty
+    spec = UncertaintySpec({c: factor * e for c, e in u.relative.items()}, factor * u.com_floor_m)
+    return build_model(assembly, make_library(library.name, list(library.modules.values()), spec, library.gravity))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -216,13 +245,34 @@ def metrics(result: SimulationResult) -> dict:
         if result.psd_band is not None else None,
         "tuner_updates": int(result.tuner_t.size),
         "psd_in_band_fraction": None,
+        "psd_in_band_after_entry_fraction": None,
+        "kappa_floor_x10_fraction": float(np.mean(result.kappa_c < 1.0 + result.rho10_norm))
+        if result.rho10_norm is not None else None,
+        **xi_metrics(result),
         "realtime_factor": result.duration_s / result.wall_s if result.wall_s > 0 else math.inf,
     }
     if result.psd_band is not None:
         late = result.psd_max[result.tuner_t >= PSD_SETTLING_S]
         lo, hi = result.psd_band
         m["psd_in_band_fraction"] = float(np.mean((late >= lo) & (late <= hi))) if late.size else None
+        inside = np.flatnonzero((result.psd_max >= lo) & (result.psd_max <= hi))
+        if inside.size:  # of the tuner updates from the first one inside the band on
+            after = result.psd_max[inside[0]:]
+            m["psd_in_band_after_entry_fraction"] = float(np.mean((after >= lo) & (after <= hi)))
     return m
+
+
+def xi_metrics(result: SimulationResult) -> dict:
+    """eq. 22 against the run: how often ||xi|| was above that cycle's bound, over the run and
+    after the first cycle inside it (the transient)."""
+    if result.xi_norm is None:
+        return {"xi_bound_max": None, "xi_norm_max": None, "xi_outside_bound_fraction": None,
+                "xi_outside_after_transient_fraction": None}
+    outside = result.xi_norm > result.xi_bound
+    inside = np.flatnonzero(~outside)
+    return {"xi_bound_max": float(result.xi_bound.max()), "xi_norm_max": float(result.xi_norm.max()),
+            "xi_outside_bound_fraction": float(outside.mean()),
+            "xi_outside_after_transient_fraction": float(outside[inside[0]:].mean()) if inside.size else 1.0}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -3,6 +3,13 @@
 Batches of L samples of u_r = kappa z per joint are Hamming-windowed (eq. 29), their one-sided PSD
 is averaged over the bins above a cut-off, and kappa_C is moved towards the PSD band that
 corresponds to torque-noise standard deviations [sigma_u,min, sigma_u,max] (eqs. 30-31).
+
+Two estimators of PSD_m (``ControlSettings.tuner_psd``): "paper", the periodogram of the one batch
+that just completed (eq. 29, the paper's); "welch", a calmer estimate at the same update rate: the
+last WELCH_BATCHES batches (fewer right after a start or a pause) cut into segments of one batch
+length with 50 % overlap (7 segments over 4 batches), each mean-removed and Hamming-windowed, their
+PSDs averaged (Welch 1967). Its scatter is about 1/sqrt(5) of the periodogram's, for a delay of up
+to 4 batches.
 """
 from __future__ import annotations
 
@@ -11,6 +18,9 @@ import math
 import numpy as np
 
 from .errors import InputError
+
+TUNER_PSD = ("paper", "welch")
+WELCH_BATCHES = 4  # batches the Welch estimate spans
 
 
 def hamming(length: int) -> np.ndarray:
@@ -73,10 +83,13 @@ class KappaTuner:
 
     def __init__(self, dof: int, *, rate_hz: float, window: int, gain: float, sigma_u_min: float,
                  sigma_u_max: float, cutoff_hz: float, pause_speed: float, kappa_init: float,
-                 kappa_max: float):
+                 kappa_max: float, psd: str = "paper"):
         if window < 8:
             raise InputError("control.tuner_window", f"must be at least 8 samples, got {window}")
+        if psd not in TUNER_PSD:
+            raise InputError("control.tuner_psd", f"must be one of {list(TUNER_PSD)}, got {psd!r}")
         self._psd = PsdEstimator(window, rate_hz, cutoff_hz)
+        self._history = np.zeros((WELCH_BATCHES * window, dof)) if psd == "welch" else None
         self.gain = gain
         self.psd_min = psd_noise_level(sigma_u_min, rate_hz)
         self.psd_max = psd_noise_level(sigma_u_max, rate_hz)
@@ -94,6 +107,7 @@ class KappaTuner:
         self.paused = False
         self._count = 0
         self._rho_max = 0.0
+        self._batches = 0  # batches in the Welch history
 
     def update(self, psd_m_max: float, rho_norm_max: float) -> float:
         """One step of eq. 31 with the clamp to [1 + ||rho||, kappa_max] (the lower bound wins)."""
@@ -111,6 +125,7 @@ class KappaTuner:
             self.paused = True
             self._count = 0
             self._rho_max = 0.0
+            self._batches = 0
             return None
         self.paused = False
         self._buffer[self._count] = u_r
@@ -120,7 +135,20 @@ class KappaTuner:
         if self._count < self._buffer.shape[0]:
             return None
         self._count = 0
-        self.last_psd = float(self._psd(self._buffer).max())
+        self.last_psd = float(self._estimate().max())
         kappa = self.update(self.last_psd, self._rho_max)
         self._rho_max = 0.0
         return kappa
+
+    def _estimate(self) -> np.ndarray:
+        """PSD_m per joint of the batch just completed ("paper") or of the Welch history."""
+        if self._history is None:
+            return self._psd(self._buffer)
+        # Welch: the batch appended to the history, overlapping segments of one batch length averaged
+        h, length = self._history, self._buffer.shape[0]
+        h[:-length] = h[length:]
+        h[-length:] = self._buffer
+        self._batches = min(self._batches + 1, WELCH_BATCHES)
+        start, hop = h.shape[0] - self._batches * length, length // 2
+        segments = [h[k:k + length] for k in range(start, h.shape[0] - length + 1, hop)]
+        return self._psd(np.concatenate(segments, axis=1)).reshape(len(segments), -1).mean(axis=0)

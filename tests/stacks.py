@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from contextlib import contextmanager
 import io
+import json
 import os
 import secrets
 import shutil
@@ -15,7 +16,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from services.bus import close_session, open_session, wait_alive
+import zenoh
+
+from services.bus import close_session, load_config, open_session, wait_alive
 from services.cli.up import COMPOSE_FILE as COMPOSE
 from services.cli.up import stack_services
 from services.compose import Stack, free_port
@@ -25,7 +28,7 @@ from shared.simulation import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV plant and control settings
-__all__ = ["COMPOSE", "ROOT", "PrivateBus", "ServiceProcesses", "free_port", "gone", "running_config_api", "SCENARIO", "scenario_deployment", "service_processes", "shipped_stack", "stop_and_check",
+__all__ = ["COMPOSE", "ROOT", "PrivateBus", "anchored_session", "ServiceProcesses", "free_port", "gone", "running_config_api", "SCENARIO", "scenario_deployment", "service_processes", "shipped_stack", "stop_and_check",
            "wait_gone"]
 
 
@@ -47,18 +50,36 @@ def wait_gone(pids: list[int], timeout_s: float = 10.0) -> bool:
     return True
 
 
+ANCHOR_ATTEMPTS = 20
+
+
+def anchored_session() -> tuple[zenoh.Session, int]:
+    """A test session holding a private anchor port itself, and the port: a free port, listened on
+    by the session (required, unlike the services' quiet attempt), so that no other process (another
+    engineer's test run) can take it between the choice and the services' start; another port if it
+    was taken meanwhile."""
+    for _ in range(ANCHOR_ATTEMPTS):
+        port = free_port()
+        config = load_config(None, port)
+        config["listen"]["endpoints"] = [e.split("#", 1)[0] for e in config["listen"]["endpoints"]]
+        try:
+            return zenoh.open(zenoh.Config.from_json5(json.dumps(config))), port
+        except zenoh.ZError:  # the port was taken between free_port() and the listen
+            continue
+    raise AssertionError(f"no free anchor port in {ANCHOR_ATTEMPTS} attempts")
+
+
 class PrivateBus:
     """A private Zenoh anchor port, the environment that puts services on it (with a private, at first
-    absent, config_api token file instead of the user's), and a test session (None with
-    ``session=False``: then the first service takes the anchor port)."""
+    absent, config_api token file instead of the user's), and a test session holding the anchor port
+    (``anchored_session``; None with ``session=False``: then the first service takes the anchor port)."""
 
     def __init__(self, session: bool = True):
-        self.port = free_port()
+        self.session, self.port = anchored_session() if session else (None, free_port())
         self._home = tempfile.mkdtemp(prefix="mrrctl-test-")
         self.env = {**{k: v for k, v in os.environ.items() if k != "MRRCTL_TOKEN"},
                     "MRRCTL_ZENOH_PORT": str(self.port), "PYTHONUNBUFFERED": "1",
                     "MRRCTL_TOKEN_FILE": os.path.join(self._home, "token")}
-        self.session = open_session(port=self.port) if session else None
 
     def write_tokens(self, text: str) -> Path:
         """Give the services' token file these lines (``NAME:SECRET`` or ``SECRET``), mode 0600."""
@@ -158,9 +179,10 @@ def scenario_deployment(dep_id: str, assembly: str, settings: dict | None = None
 def service_processes(logs: Path):
     """ServiceProcesses on a private bus, with a test session on it (``.session``) and an API token in
     their environment (``.token``); at exit the session closes and the processes are stopped and checked."""
-    s = ServiceProcesses(free_port(), logs)
+    session, port = anchored_session()
+    s = ServiceProcesses(port, logs)
     s.env["MRRCTL_TOKEN"] = s.token = secrets.token_urlsafe(16)
-    s.session = open_session(port=s.port)
+    s.session = session
     try:
         yield s
     finally:

@@ -89,11 +89,14 @@ def test_body_larger_than_the_limit_is_refused_before_parsing(api):
 
 
 PAPER_2 = json.loads((ROOT / "deploy" / "assemblies" / "paper-2.json").read_text())
-# inputs the schema lets through into the free-form settings / plant objects that once gave a 500
+# inputs the schema lets through into the free-form settings / plant objects that once gave a 500 (or
+# a 202: out-of-range values)
 EDGES = [
     ({"settings": {"mc_samples": 10 ** 30}}, "body.settings", "64 bits"),
     ({"settings": {"mc_samples": 10 ** 12}}, "settings.mc_samples", "1..1000000"),
     ({"settings": {"tuner_window": 2 ** 40}}, "settings.tuner_window", "8..65536"),
+    ({"settings": {"rate_hz": 1e308}}, "settings.rate_hz", "[1, 10000] Hz, got 1e+308"),  # once deployed
+    ({"plant": {"watchdog_periods": 1}}, "plant.watchdog_periods", "2..1000000"),
     ({"plant": {"seed": 2 ** 70}}, "body.plant", "64 bits"),
     ({"plant": {"model_error": {"mass": [2 ** 64]}}}, "body.plant", "64 bits"),
     ({"modules": ["1", 2 ** 70]}, "assembly.modules[1]", "unknown module ID"),

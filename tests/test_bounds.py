@@ -272,7 +272,10 @@ def test_exact_hull_attained_by_box_vertex(name):
                                     side * np.stack([qd[g.joints], np.sign(qd[g.joints])], axis=1) >= 0)
                             if g.kind == "viscous_coulomb" else g.params.nominal for g in model.friction]
                 w = vertex[i] + friction_torque(model, qd, friction)[i] - tau0[i] + side * d_max[i]
-                assert expected == pytest.approx(w, rel=1e-9, abs=1e-9), (name, i, side)
+                # up to the a-priori rounding term of the floating-point regressor, outward
+                slack = bound.regressor_error(qd, y) * np.maximum(np.abs(box.lo), np.abs(box.hi)).sum()
+                assert expected == pytest.approx(w, rel=1e-9, abs=1e-9 + slack), (name, i, side)
+                assert side * (expected - w) >= -1e-9
 
 
 # ---------------------------------------------------------------------------------------------
@@ -356,7 +359,9 @@ def test_zero_width_box_gives_disturbance_bound(name, method):
         bound = make_bound(model, method, disturbance)
         expected = np.broadcast_to(disturbance, (model.dof,))
         for q, qd, y in random_states(model, np.random.default_rng(5), 5):
-            np.testing.assert_allclose(bound.rho(q, qd, y), expected, rtol=0, atol=1e-12)
+            # the exact hull adds the a-priori rounding of Pinocchio's regressor (< 1e-9 N m here)
+            tol = 1e-12 + (1e4 * bound.regressor_error(qd, y) if method == "exact" else 0.0)
+            assert np.all(bound.rho(q, qd, y) >= expected) and np.all(bound.rho(q, qd, y) <= expected + tol)
             lower, upper = bound.phi(q, qd, y)
             assert np.all(lower <= -expected) and np.all(upper >= expected)
 
@@ -384,10 +389,14 @@ def test_sigmoid_friction_enclosure():
             w = FRICTION_MODELS["sigmoid"].evaluate(params, qd) - nominal
             interval = friction_enclosure(model, qd)
         assert np.all(w >= lower) and np.all(w <= upper), speed
-        # equal up to the a-priori rounding-error widening, which grows with |qd|
-        tol = 1e-13 * (1.0 + speed)
-        np.testing.assert_allclose(lower, interval.lo - nominal, rtol=0, atol=tol)
-        np.testing.assert_allclose(upper, interval.hi - nominal, rtol=0, atol=tol)
+        # the linear bound (mean value, sigma' <= 1/4) is wider than the interval evaluation by at
+        # most its |qd| and constant terms (see bounds._SigmoidMismatch)
+        box, p0 = group.params.box, group.params.nominal
+        r = np.maximum(box.hi - p0, p0 - box.lo)
+        m = np.maximum(np.abs(box.lo), np.abs(box.hi))
+        extra = (r[:, 0] + p0[:, 0]) * (r[:, 1] * np.abs(qd) / 4 + (r[:, 1] * m[:, 2] + m[:, 1] * r[:, 2]) / 2)
+        slack = bound.regressor_error(qd, y) * np.abs(model.inertial.nominal).sum()  # grows with |qd|^2
+        assert np.all(upper - lower <= (interval.hi - interval.lo) + 2 * (r[:, 0] + extra + slack) + 1e-9 * (1 + speed))
 
 
 def test_unknown_method_is_an_input_error():

@@ -1,9 +1,11 @@
 """The compose-style launcher (services/compose.py) with small real processes: dependency order,
-readiness, a dying service stopping the stack, restarts, stop escalation, nothing left behind."""
+readiness, a dying service stopping the stack, restarts with a backoff and a limit per minute, stop
+escalation, nothing left behind."""
 from __future__ import annotations
 
 import io
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -16,6 +18,7 @@ import pytest
 from services.compose import Stack, StackError, highest_rt_priority, load_compose, realtime_threads, substitute
 from shared.errors import InputError
 from stacks import COMPOSE, gone
+from waiting import wait_for
 
 
 def write(tmp_path: Path, text: str) -> Path:
@@ -46,10 +49,13 @@ def test_shipped_compose_file_orders_services_and_substitutes():
     names = [s.name for s in services]
     assert names.index("config_api") > names.index("plant") and names.index("config_api") > names.index("controller")
     plant = services[names.index("plant")]
-    assert plant.command == ("/py", "-m", "services.plant_sim", "--robot", "r1", "--clock", "lockstep")
+    assert plant.command == ("/py", "-m", "services.plant_sim", "--robot", "r1", "--clock", "lockstep",
+                             "--control", "networked")
     assert plant.ready.kind == "liveliness" and plant.ready.target == "mrrctl/r1/alive/plant"
     api = services[names.index("config_api")]
     assert "8123" in api.command and api.ready.target == "http://127.0.0.1:8123/health"
+    # every service is restarted on failure, from 0.5 s on, at most 5 times a minute
+    assert {(s.restart, s.restart_backoff_s, s.restart_limit_per_minute) for s in services} == {(True, 0.5, 5)}
 
 
 def test_substitution_defaults_and_missing_variables():
@@ -67,6 +73,14 @@ def test_substitution_defaults_and_missing_variables():
     ("a: {command: [x], ready: {log: x, http: y}}", "services.a.ready", "exactly one"),
     ("a: {command: [x], ready: {log: '('}}", "services.a.ready.log", "regular expression"),
     ("a: {command: [x], restart: always}", "services.a.restart", "on-failure"),
+    ("a: {command: [x], restart: 'on-failure:3'}", "services.a.restart", "restart_limit_per_minute"),
+    ("a: {command: [x], restart_backoff_s: 1}", "services.a.restart_backoff_s", "only with restart: on-failure"),
+    ("a: {command: [x], restart: on-failure, restart_backoff_s: 0}", "services.a.restart_backoff_s", "(0, 60]"),
+    ("a: {command: [x], restart: on-failure, restart_backoff_s: .inf}", "services.a.restart_backoff_s", "inf"),
+    ("a: {command: [x], restart: on-failure, restart_limit_per_minute: 0}", "services.a.restart_limit_per_minute",
+     "1..100"),
+    ("a: {command: [x], restart: on-failure, restart_limit_per_minute: 2.5}",
+     "services.a.restart_limit_per_minute", "got 2.5"),
     ("a: {command: [x], stop_signal: SIGHUP}", "services.a.stop_signal", "SIGTERM"),
     ("a: {command: [x], cpuset: 'one'}", "services.a.cpuset", "'one' is not a CPU number"),
     ("a: {command: [x], cpuset: '3-1'}", "services.a.cpuset", "'3-1'"),
@@ -195,21 +209,68 @@ def test_a_dying_service_stops_the_stack_with_failure(tmp_path):
     assert all(gone(p) for p in pids)
 
 
-def test_restart_on_failure_is_bounded(tmp_path):
+def test_restart_on_failure_backs_off_and_stops_the_stack_beyond_its_limit(tmp_path):
+    # each start appends its time to a file: the gaps between starts are its 0.3 s life plus the
+    # backoff (0.2, then 0.4 s)
+    starts = tmp_path / "starts"
+    code = (f"import sys, time; open(r'{starts}', 'a').write(str(time.monotonic()) + ' '); print('up'); "
+            "time.sleep(0.3); sys.exit(1)")
     path = write(tmp_path, f"""
         services:
-          flaky:
-            command: {py("import time, sys; print('up'); time.sleep(0.2); sys.exit(1)")}
+          steady:
+            command: {py("import time; print('up'); time.sleep(60)")}
             ready: {{log: up}}
-            restart: "on-failure:2"
+          flaky:
+            command: {py(code)}
+            ready: {{log: up}}
+            restart: on-failure
+            restart_backoff_s: 0.2
+            restart_limit_per_minute: 2
         """)
     out = io.StringIO()
     with Stack(load_compose(path, {}), out=out, colour=False) as stack:
         stack.start()
+        steady = stack.service("steady").process.pid
         assert stack.supervise(threading.Event()) == 1
+        assert not gone(steady)  # the others ran on through the restarts
     text = out.getvalue()
-    assert "restart 1 of 2" in text and "restart 2 of 2" in text and "restart 3" not in text
-    assert text.count("flaky | up") == 3
+    assert "flaky exited with code 1; restart 1 within a minute (limit 2) in 0.2 s" in text
+    assert "flaky exited with code 1; restart 2 within a minute (limit 2) in 0.4 s" in text
+    assert ("flaky exited with code 1: it failed 3 times within a minute, beyond its restart_limit_per_minute "
+            "of 2; stopping the stack") in text
+    assert text.count("restarting flaky") == 2 and "restart 3" not in text
+    times = [float(t) for t in starts.read_text().split()]
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    assert len(times) == 3 and gaps[0] >= 0.5 and gaps[1] >= 0.7, gaps  # doubled (machine stalls only add)
+    assert gone(steady)
+
+
+def test_a_killed_service_is_restarted_and_reported_ready_again(tmp_path):
+    path = write(tmp_path, f"""
+        services:
+          worker:
+            command: {py("import time; time.sleep(0.3); print('up'); time.sleep(60)")}
+            ready: {{log: up}}
+            restart: on-failure
+            restart_backoff_s: 0.1
+        """)
+    out, stop = io.StringIO(), threading.Event()
+    with Stack(load_compose(path, {}), out=out, colour=False) as stack:
+        stack.start()
+        first = stack.pids[0]
+        watcher = threading.Thread(target=lambda: stop.set() if stack.supervise(stop) == 0 else None)
+        watcher.start()
+        try:
+            os.kill(first, signal.SIGKILL)
+            wait_for(lambda: "worker is ready again" in out.getvalue(), "the restarted worker ready")
+            assert stack.pids and stack.pids[0] != first and not gone(stack.pids[0])
+        finally:
+            stop.set()
+            watcher.join(10)
+        pids = stack.pids
+    text = out.getvalue()
+    assert "worker exited with code -9 (SIGKILL); restart 1 within a minute (limit 5) in 0.1 s" in text
+    assert "stopping the stack" not in text and all(gone(p) for p in pids)
 
 
 def test_not_ready_in_time_and_dying_before_ready_raise(tmp_path):

@@ -37,11 +37,11 @@ PAPER_2 = json.loads((ROOT / "deploy" / "assemblies" / "paper-2.json").read_text
 def test_store_migrates_once_and_keeps_its_data(tmp_path):
     path = tmp_path / "s.sqlite3"
     store = Store(path)
-    assert store.schema_version() == len(MIGRATIONS) == 3
+    assert store.schema_version() == len(MIGRATIONS) == 4
     aid = store.add_assembly("a", {"name": "a"})
     store.close()
     store = Store(path)  # reopening runs no migration again and keeps the rows
-    assert store.schema_version() == 3 and store.assembly(aid).body == {"name": "a"}
+    assert store.schema_version() == 4 and store.assembly(aid).body == {"name": "a"}
     store.close()
     with sqlite3.connect(path) as db:
         db.execute("UPDATE schema_version SET version = 99")
@@ -287,3 +287,19 @@ def test_a_stored_design_the_library_no_longer_matches_fails_after_a_restart(tmp
     row = store.deployment(deployment_id)
     assert link.published == [] and row.status == "failed"
     assert row.error.startswith("cannot be rebuilt after a restart: ") and "design.digest" in row.error, row.error
+
+
+def test_a_design_beyond_the_sampling_cap_is_refused_or_deployed_with_its_warning(api):
+    """At 30 Hz eq. 24's omega is above 2 pi f_s / 30 (kappa_max = 0): 422 naming the cause, unless
+    allow_kappa_over_cap accepts it; then the summary (POST answer and GET /deployment) says why."""
+    slow = {"rate_hz": 30.0, "psd_cutoff_hz": 3.0, "tuner_window": 16}
+    answer = httpx.post(f"{api['url']}/assemblies", json={**PAPER_2, "settings": slow})
+    assert answer.status_code == 422
+    detail = answer.json()["detail"]
+    assert detail["where"].endswith("rate_hz") and "above the sampling cap" in detail["reason"], detail
+    answer = httpx.post(f"{api['url']}/assemblies",
+                        json={**PAPER_2, "settings": {**slow, "allow_kappa_over_cap": True}})
+    assert answer.status_code == 202, answer.text
+    assert any("sampling cap" in w for w in answer.json()["summary"]["warnings"])
+    latest = httpx.get(f"{api['url']}/deployment").json()["latest"]
+    assert any("sampling cap" in w for w in latest["summary"]["warnings"]) and latest["summary"]["xi_bound"] > 0

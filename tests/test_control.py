@@ -70,16 +70,13 @@ def simulate(ctl, q0, ref, steps, substeps=4):
 
 
 def lyapunov(ctl, log, q_ref):
-    """V = xi^T P(q) xi (eq. 17) with P(q) = P_unit x diag(M0(q)), along the log."""
+    """V = xi^T P xi (eq. 17) with the constant P = P_unit x diag(m), m = gains.q_diag, along the log."""
     dep = ctl.deployment
-    pm = pinocchio_model(dep.model)
-    data = pm.createData()
     P = dep.gains.p_unit
     out = []
     for q, v, integral, _ in log:
         xi = np.stack([integral, q_ref - q, -v]) if dep.gains.integral else np.stack([q_ref - q, -v])
-        M = np.array(pin.crba(pm, data, q))
-        out.append(float(np.einsum("ij,in,jn,n->", P, xi, xi, np.diag(M))))
+        out.append(float(np.einsum("ij,in,jn,n->", P, xi, xi, dep.gains.q_diag)))
     return np.array(out)
 
 
@@ -114,7 +111,8 @@ def test_robust_term_makes_v_decrease_at_least_as_fast(paper5, integral):
     assert np.all(V["robust"][1:] <= V["id_pid"][1:])
     assert V["robust"][-1] < 0.9 * V["id_pid"][-1]
     flags = {f for *_, r in logs["robust"] for f in r.diagnostics.flags}
-    assert flags == {"tuner_paused"}
+    # at rest |qd| <= 4 sigma_qd: a Coulomb reversal is possible, rho takes 2 |f_c| and the floor wins
+    assert flags == {"tuner_paused", "kappa_floor"}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -141,8 +139,9 @@ def test_step_is_eq6_with_the_robust_term_and_the_kappa_floor(paper5):
     kappa = max(dep.gains.kappa_init, 1.0 + np.linalg.norm(rho))
     assert kappa > dep.gains.kappa_init and "kappa_floor" in r.diagnostics.flags
     assert r.diagnostics.kappa_eff == pytest.approx(kappa, rel=1e-12)
+    assert r.diagnostics.xi_bound == pytest.approx(dep.xi_bound_factor * np.linalg.norm(rho) / kappa, rel=1e-12)
     p = g.p_unit[-1]
-    z = np.diag(M) * (p[0] * integral + p[1] * e + p[2] * de)  # B^T P xi, P = P_unit x diag(M0)
+    z = g.q_diag * (p[0] * integral + p[1] * e + p[2] * de)  # B^T P xi, P = P_unit x diag(m), constant
     np.testing.assert_allclose(r.tau_robust, kappa * z, rtol=1e-10)
     limit = paper5.limits.torque
     np.testing.assert_allclose(r.tau, np.clip(tau_id + kappa * z, -limit, limit), rtol=1e-9, atol=1e-9)

@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import httpx
@@ -69,6 +68,18 @@ def deploy(system, name: str) -> dict:
     return deploy_and_wait(system["api"], body, 60.0, "test")
 
 
+@pytest.fixture
+def deployed(system) -> dict:
+    """The system running a 6-joint robot: the active deployment (paper-5 deployed if none is, so
+    that a test runs alone and in any order)."""
+    active = httpx.get(f"{system['api']}/deployment").json()["active"]
+    if active is None:
+        deploy(system, "paper-5")
+        active = httpx.get(f"{system['api']}/deployment").json()["active"]
+    first(system["diagnostics"], lambda d: d.deployment_id == active["id"] and d.dof == 6, 60.0)
+    return active
+
+
 def tracking(system, deployment_id: str, seconds: float) -> tuple[list, np.ndarray]:
     """Diagnostics of ``seconds`` simulated seconds of the named trajectory on this deployment."""
     diagnostics = system["diagnostics"]
@@ -117,7 +128,7 @@ def test_deploy_track_and_redeploy(system):
     assert window and float(np.sqrt(np.mean(errors ** 2))) < 2.0 * networked + 0.01
 
 
-def test_invalid_assembly_leaves_the_running_loop_alone(system):
+def test_invalid_assembly_leaves_the_running_loop_alone(system, deployed):
     api, diagnostics = system["api"], system["diagnostics"]
     before = httpx.get(f"{api}/deployment").json()
     active = before["active"]["id"]
@@ -135,7 +146,7 @@ def test_invalid_assembly_leaves_the_running_loop_alone(system):
     assert after["active"] == before["active"] and after["latest"] == before["latest"]
 
 
-def test_cli_deploy_and_watch(system, tmp_path, capsys, monkeypatch):
+def test_cli_deploy_and_watch(system, deployed, tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("MRRCTL_ZENOH_PORT", str(system["bus"].port))
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"name": "bad", "library": "improv", "modules": ["1", "4", "99"]}))
@@ -147,9 +158,8 @@ def test_cli_deploy_and_watch(system, tmp_path, capsys, monkeypatch):
     assert len(lines) == 3 and all(d["deployment_id"] == active and d["dof"] == 6 for d in lines)
 
 
-def test_move_ends_at_the_target_and_out_of_limit_is_refused(system):
-    api, diagnostics = system["api"], system["diagnostics"]
-    active = httpx.get(f"{api}/deployment").json()["active"]
+def test_move_ends_at_the_target_and_out_of_limit_is_refused(system, deployed):
+    api, diagnostics, active = system["api"], system["diagnostics"], deployed
     model = build_model(load_assembly(active["assembly_name"]))
     lim = model.limits
     answer = httpx.post(f"{api}/trajectory", json={"kind": "move", "target": [lim.position_upper[0] + 0.1] + [0.0] *
@@ -211,10 +221,9 @@ def mrrctl_up(bus: PrivateBus, robot: str, port: int, db: Path, *options: str):
     reader.start()
     services = []
     try:
-        deadline = time.monotonic() + 90
-        while not any("running; Ctrl-C stops everything" in line for line in lines):
-            assert up.poll() is None and time.monotonic() < deadline, "".join(lines)
-            time.sleep(0.1)
+        wait_for(lambda: up.poll() is not None or any("running; Ctrl-C stops everything" in line for line in lines),
+                 "mrrctl up running", timeout_s=90.0, poll_s=0.1)
+        assert up.poll() is None, "".join(lines)
         services = children(up.pid)
         yield up, lines, services
     finally:

@@ -12,6 +12,7 @@ import httpx
 import numpy as np
 import pytest
 
+from bench.stalls import StallProbe
 from services import bus
 from services.compose import free_port
 from services.controller.loop import ControllerService
@@ -20,14 +21,16 @@ from shared.keys import robot_keys
 from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode
 from shared.model import build_model
 from stacks import ROOT, STALL_TOLERANT, scenario_deployment, service_processes
-from waiting import Recorder, wait_for
+from waiting import Collector, Recorder, wait_for
 
 RATE_HZ = 500.0  # the paper's rate (and the default)
 PERIOD_S = 1.0 / RATE_HZ
 PLANT_WATCHDOG_PERIODS = 20  # the default (the Franka Control Interface's 20 lost packets)
-# the controller's watchdog: 30 ms, so that a loaded machine's scheduling delays fit in the 50 ms limit
-CONTROLLER_WATCHDOG_PERIODS = 15
-DETECTION_LIMIT_S = 0.050  # the controller reports a lost plant within 50 ms of its last state
+CONTROLLER_WATCHDOG_PERIODS = 15  # the controller's watchdog: 30 ms
+# the controller reports a lost plant within its watchdog time, plus the longest stall of this machine
+# (bench/stalls.py, run beside the test) in that time, plus the probe's threshold and the report's hop
+PROBE_THRESHOLD_S = 0.005
+REPORT_SLACK_S = 0.005
 ASSEMBLY = "panda"  # its modules limit the torque rate (IMPROV modules give no rate limit)
 RATE_LIMIT = 1000.0  # N m/s, the Panda library's dtau_max on every joint (Franka's)
 
@@ -41,6 +44,16 @@ def _deployment(dep_id: str) -> DeploymentMsg:
 def stack(tmp_path):
     with service_processes(tmp_path) as s:
         yield s
+
+
+@pytest.fixture
+def probe():
+    """The machine's stalls while the test runs (normal scheduler, as the services here)."""
+    p = StallProbe(0, PROBE_THRESHOLD_S)
+    try:
+        yield p
+    finally:
+        p.stop()
 
 
 def _serve_deployment(stack, keys, msg: DeploymentMsg) -> tuple:
@@ -67,7 +80,7 @@ def _check_rate_limited(commands: list, dep_id: str) -> int:
     return len(mine) - 1
 
 
-def test_plant_killed_then_restarted(stack):
+def test_plant_killed_then_restarted(stack, probe):
     robot, keys = "f-plant", robot_keys("f-plant")
     plant = stack.plant(robot, "realtime", name="plant-1")
     stack.controller(robot, "realtime")
@@ -87,11 +100,16 @@ def test_plant_killed_then_restarted(stack):
         first_fault, fault = next((t, d) for t, d in faults_after_kill() if t >= last_state)
         assert "state_timeout" in fault.flags and fault.deployment_id == "dep-f"
         detection = first_fault - last_state
-        print(f"fault reported {detection * 1e3:.1f} ms after the last state")
-        assert CONTROLLER_WATCHDOG_PERIODS * PERIOD_S <= detection + 5e-3 and detection <= DETECTION_LIMIT_S, detection
+        probe.stop()
+        watchdog = CONTROLLER_WATCHDOG_PERIODS * PERIOD_S
+        stall = probe.worst_within(last_state, first_fault)
+        limit = watchdog + stall + PROBE_THRESHOLD_S + REPORT_SLACK_S
+        print(f"fault reported {detection * 1e3:.1f} ms after the last state (limit {limit * 1e3:.1f} ms: "
+              f"the watchdog, a stall of {stall * 1e3:.1f} ms, slack)")
+        assert watchdog <= detection + REPORT_SLACK_S and detection <= limit, (detection, limit)
         # no command while the plant is gone
         silent_from = first_fault + 0.01
-        time.sleep(0.3)
+        time.sleep(0.3)  # on purpose: 0.3 s without a plant
         assert not [t for t, _ in commands.timed() if t > silent_from]
         assert diags.last().mode == "fault" and diags.last().cycles == fault.cycles
 
@@ -130,7 +148,7 @@ def test_controller_killed_plant_stops_safely_and_resumes(stack):
         assert all(s.status == "ok" for _, s in snapshot if last_command < s.seq < first_safe.seq)
         assert safe.deployment_id == ""  # a safe plant serves no deployment
         # braking: the joints come to rest (measured qd noise sigma = 0.03 rad/s)
-        time.sleep(0.5)
+        wait_for(lambda: states.timed()[-1][0] > first_safe_t + 0.5, "0.5 s of states in the safe stop")
         late = [s for t, s in states.timed() if t > first_safe_t + 0.3]
         assert late and all(s.status == "safe_stop" for s in late)
         assert float(np.mean([np.abs(s.qd).mean() for s in late])) < 0.05
@@ -170,7 +188,7 @@ def test_config_api_killed_control_continues(stack, tmp_path):
     before = wait_for(lambda: diags.last(lambda d: d.deployment_id == dep_id and d.cycles > 500), "control running")
     stack.kill(api)
     killed = time.perf_counter()
-    time.sleep(2.0)
+    wait_for(lambda: commands.timed()[-1][0] > killed + 2.0, "commands for 2 s after the kill")
     window = [c for t, c in commands.timed() if killed < t <= killed + 2.0]
     # commands kept coming at the control rate (generous for a loaded machine), for the same deployment
     assert len(window) > 0.5 * 2.0 * RATE_HZ, len(window)
@@ -229,6 +247,13 @@ def test_after_a_stall_the_controller_answers_the_newest_state_only():
     loop = ControllerService(session, "f-stall", "lockstep")
     n = build_model(load_assembly(ASSEMBLY)).dof
     commands = Recorder(session, keys.command, TorqueCommand)
+    sent = Collector(session, keys.state, bytes)  # beside the controller's subscriber, in the same session
+    taken, answer = [], loop.answer
+
+    def answer_taken(states, arrival, invalid=0):  # what the cycle thread took, before it waits for the lock
+        taken.append([s.seq for s in states])
+        return answer(states, arrival, invalid)
+    loop.answer = answer_taken
 
     def state(seq: int) -> bytes:
         return encode(JointState(seq, seq * PERIOD_S, np.zeros(n), np.zeros(n), "dep-s"))
@@ -239,17 +264,17 @@ def test_after_a_stall_the_controller_answers_the_newest_state_only():
         wait_for(lambda: commands.last(lambda c: c.seq == 1), "the command for state 1")
         with loop.lock:  # a stalled cycle: the cycle thread takes state 2, then waits
             session.put(keys.state, state(2))
-            time.sleep(0.3)
+            wait_for(lambda: taken[-1] == [2], "the cycle thread holding state 2")
             for data in (b"\xc1", state(3), state(4), state(5)):
                 session.put(keys.state, data)
-            time.sleep(0.3)
+            wait_for(lambda: len(sent.items) == 6, "the states queued behind it delivered")
         wait_for(lambda: commands.last(lambda c: c.seq == 5), "the command for state 5")
-        time.sleep(0.1)
-        assert sorted({c.seq for _, c in commands.timed()}) == [1, 2, 5]
+        # (one publisher, in order: a command for 3 or 4 would have come before the one for 5)
+        assert sorted({c.seq for _, c in commands.timed()}) == [1, 2, 5] and taken[-1] == [3, 4, 5]
         assert loop.cycle.dropped == {"skipped": 2, "invalid": 1}
     finally:
         loop.stop.set()
-        bus.close_session(session, commands.sub, *loop.entities())
+        bus.close_session(session, commands.sub, sent.sub, *loop.entities())
 
 
 @pytest.mark.slow

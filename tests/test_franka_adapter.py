@@ -16,7 +16,7 @@ from services.adapters import franka
 from services.adapters.franka import FrankaAdapter, franka_torque, robot_state
 from shared.assembly import load_assembly
 from shared.errors import InputError
-from shared.messages import DeploymentMsg, JointState, ResumeRequest, TorqueCommand, encode
+from shared.messages import Diagnostics, DeploymentMsg, JointState, ResumeRequest, TorqueCommand, encode
 from stacks import PrivateBus
 from waiting import Recorder, wait_for
 
@@ -91,7 +91,7 @@ def rig():
     bus = PrivateBus()
     io = SyntheticFranka(GRAVITY.copy(), SyntheticState(list(Q), list(DQ), [0, 0, 0, 0, 0, 0, 0.5], Duration(0.0)))
     log = []
-    adapter = FrankaAdapter("fr1", io, zenoh_port=bus.port, log=log.append)
+    adapter = FrankaAdapter("fr1", io, control="networked", zenoh_port=bus.port, log=log.append)
     keys = adapter.plant.keys
     states = Recorder(bus.session, keys.state, JointState)
     pubs = SimpleNamespace(deployment=bus.session.declare_publisher(keys.deployment),
@@ -233,6 +233,45 @@ def test_robot_error_stops_the_robot_and_sends_nothing_more(rig):
     assert rig.adapter.run(threading.Event()) == 1
     assert rig.io.events[-1] == "stop" and len(rig.io.sent) == writes
     assert any("NetworkException" in line and "Timeout" in line for line in rig.log)
+
+
+def test_co_located_controller_answers_each_state_within_its_period():
+    """The default: the control cycle runs in the adapter; a deployment arrives over the bus, and each
+    state read is answered and its torque written in the same period; command and diagnostics are
+    published on the usual keys."""
+    bus = PrivateBus()
+    io = SyntheticFranka(GRAVITY.copy(), SyntheticState(list(Q), list(DQ), [0.0] * 7, Duration(0.0)))
+    log = []
+    adapter = FrankaAdapter("fr2", io, zenoh_port=bus.port, log=log.append)
+    keys = adapter.plant.keys
+    commands = Recorder(bus.session, keys.command, TorqueCommand)
+    diagnostics = Recorder(bus.session, keys.diagnostics, Diagnostics)
+    deployment = bus.session.declare_publisher(keys.deployment)
+    try:
+        wait_for(lambda: deployment.matching_status.matching)
+        deployment.put(encode(DeploymentMsg("panda-c", load_assembly("panda").to_dict(),
+                                            {"rate_hz": 1000.0, "watchdog_periods": 250})))
+
+        def written():
+            adapter.cycle()
+            return io.sent
+        wait_for(written, "the first torque written", poll_s=0.001)
+        for _ in range(50):
+            writes = len(io.sent)
+            adapter.cycle()
+            assert len(io.sent) == writes + 1  # read, answered and written in one period
+        seq = adapter.plant.status()["seq"]
+        assert wait_for(lambda: commands.last(lambda c: c.seq == seq), "the last command on the bus").tau.shape == (7,)
+        assert {c.deployment_id for c in commands.items} == {"panda-c"}
+        wait_for(lambda: diagnostics.last(lambda d: d.deployment_id == "panda-c" and d.cycles >= 50), "diagnostics")
+        assert adapter.plant.status()["dropped"] == {} and adapter.plant.mode == "running"
+        for tau in io.sent:
+            assert np.all(np.isfinite(tau)) and np.all(np.abs(tau + GRAVITY) <= PANDA_LIMITS + 1e-9)
+    finally:
+        commands.close()
+        diagnostics.close()
+        bus.close()
+        adapter.close()
 
 
 def test_franka_torque_keeps_the_total_within_the_limit_first():

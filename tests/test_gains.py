@@ -6,6 +6,7 @@ system, closed-form polynomials and a brute-force scan of the closed-loop poles.
 """
 import itertools
 import math
+from dataclasses import replace
 
 import numpy as np
 import pinocchio as pin
@@ -14,8 +15,9 @@ import scipy.linalg
 
 from shared.assembly import load_assembly
 from shared.dynamics import pinocchio_model
-from shared.gains import (automatic_gains, inertia_eigenvalue_samples, lyapunov_unit, pole_placement,
-                          robust_gain_cap, sampling_cap)
+from shared.gains import (INERTIA_FLOOR, automatic_gains, inertia_eigenvalue_samples, lyapunov_unit,
+                          pole_placement, robust_gain_cap, sampling_cap)
+from shared.library import Uncertain
 from shared.model import build_model
 
 SIGMA_U_MIN, SIGMA_U, SIGMA_QD, ETA = 2.4, 2.8, 0.03, 1.1
@@ -194,7 +196,41 @@ def test_q_scale_is_linear_and_the_automatic_scale_matches_the_noise_band(paper5
     pm = pinocchio_model(paper5)
     data = pm.createData()
     qs = np.random.default_rng(0).uniform(paper5.limits.position_lower, paper5.limits.position_upper, (300, paper5.dof))
-    m0_max = max(np.diag(np.array(pin.crba(pm, data, q))).max() for q in qs)
-    # kappa_init times the velocity-noise gain of u_r on the heaviest joint: half the band's lower edge
-    noise = auto.kappa_init * m0_max * auto.p_unit[-1, -1] * SIGMA_QD
+    m = np.min([np.diag(np.array(pin.crba(pm, data, q))) for q in qs], axis=0)  # min_q M0_ii per joint
+    np.testing.assert_allclose(auto.q_diag, m, rtol=1e-12)  # the constant weights of Q (and P)
+    # kappa_init times the velocity-noise gain of u_r = kappa m_i (... + p33 de) on the joint of
+    # largest m_i: half the band's lower edge
+    noise = auto.kappa_init * m.max() * auto.p_unit[-1, -1] * SIGMA_QD
     assert noise == pytest.approx(SIGMA_U_MIN / 2, rel=1e-9)
+
+
+def test_p_is_one_matrix_at_every_q_and_keeps_the_robust_poles_within_the_cap(paper5):
+    """eqs. 16-17 with Q_i = m_i Q_unit: P = blockdiag(m_i P_unit) solves the full Lyapunov equation
+    and does not depend on q; at any sampled q the decoupled robust loop at kappa_max, with gain
+    kappa m_i / M0_ii(q) <= kappa, keeps every pole within |s| <= omega_max."""
+    g = gains_of(paper5, samples=300)
+    n = paper5.dof
+    P = np.kron(g.p_unit, np.diag(g.q_diag))  # state (int e, e, de), each n joints
+    A = np.block([[np.zeros((n, n)), np.eye(n), np.zeros((n, n))], [np.zeros((n, n)), np.zeros((n, n)), np.eye(n)],
+                  [-g.ki[0] * np.eye(n), -g.kp[0] * np.eye(n), -g.kd[0] * np.eye(n)]])
+    Q = -(A.T @ P + P @ A)
+    assert np.allclose(Q, np.diag(np.diag(Q)), atol=1e-9) and np.all(np.diag(Q) > 0)  # diagonal, positive
+    pm = pinocchio_model(paper5)
+    data = pm.createData()
+    for q in np.random.default_rng(0).uniform(paper5.limits.position_lower, paper5.limits.position_upper, (50, n)):
+        ratio = g.q_diag / np.diag(np.array(pin.crba(pm, data, q)))
+        assert np.all(ratio <= 1.0 + 1e-12)
+        for r in ratio:  # char(s) + kappa_max r (p33 s^2 + p32 s + p31) = 0
+            roots = np.roots(np.polyadd([1.0, g.kd[0], g.kp[0], g.ki[0]], g.kappa_max * r * g.p_unit[-1, ::-1]))
+            assert np.abs(roots).max() <= g.omega_max * (1 + 1e-9)
+
+
+def test_integral_limit_and_q_weights_stay_finite_for_a_massless_link(paper5):
+    """A link with no mass and no armature: M0_ii can be 0 at some q; the floor keeps the integral
+    clamp finite and P positive definite."""
+    massless = replace(paper5, armature=Uncertain.exact(np.zeros(paper5.dof)),
+                       inertial=Uncertain.exact(np.where(np.arange(paper5.dof)[:, None] == paper5.dof - 1, 0.0,
+                                                         paper5.inertial.nominal)))
+    g = gains_of(massless, samples=50)
+    assert np.all(np.isfinite(g.integral_limit)) and np.all(g.q_diag > 0)
+    assert g.q_diag[-1] == pytest.approx(INERTIA_FLOOR * g.lambda_m_max)

@@ -18,15 +18,16 @@ from shared.model import build_model
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import (MAX_BYTES, PLANT_STATUSES, Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint,
-                             ResumeRequest, TorqueCommand, TrajectoryRequest, decode, encode)
+                             ReconfigureRequest, ResumeRequest, Topology, TorqueCommand, TrajectoryRequest, decode,
+                             encode)
 from stacks import scenario_deployment, service_processes
 from waiting import Recorder, wait_for
 
 CLASSES = (JointState, TorqueCommand, ReferenceSetpoint, TrajectoryRequest, Diagnostics, DeploymentMsg,
-           ResumeRequest)
+           ResumeRequest, Topology, ReconfigureRequest)
 TYPE_NAMES = {JointState: "joint_state", TorqueCommand: "torque_command", ReferenceSetpoint: "reference_setpoint",
               TrajectoryRequest: "trajectory_request", Diagnostics: "diagnostics", DeploymentMsg: "deployment",
-              ResumeRequest: "resume_request"}
+              ResumeRequest: "resume_request", Topology: "topology", ReconfigureRequest: "reconfigure_request"}
 VALID = {  # one valid wire map per class, written out by hand (not produced by encode)
     JointState: {"v": 1, "type": "joint_state", "seq": 3, "time": 0.5, "q": [0.1, 0.2], "qd": [0.0, -1.0],
                  "deployment_id": "d", "status": "ok"},
@@ -42,6 +43,9 @@ VALID = {  # one valid wire map per class, written out by hand (not produced by 
     DeploymentMsg: {"v": 1, "type": "deployment", "id": "d", "assembly": {"name": "x", "modules": [1, 2.5]},
                     "settings": {}, "plant": {}, "created": 0.0},
     ResumeRequest: {"v": 1, "type": "resume_request", "reason": "operator"},
+    Topology: {"v": 1, "type": "topology", "seq": 2, "time": 1.7e9, "library": "improv", "modules": ["1", "21"],
+               "source": "plant_sim"},
+    ReconfigureRequest: {"v": 1, "type": "reconfigure_request", "modules": ["1", "21"], "library": "improv"},
 }
 
 # any msgpack value: scalars of every wire type, nested lists and maps

@@ -41,7 +41,7 @@ def test_version_1_database_is_migrated_in_place(tmp_path):
                          "INSERT INTO deployments (id, assembly_id, status, settings, plant, created, activated, "
                          "requested_by) VALUES ('d1', 1, 'active', '{}', '{}', 11.0, 12.0, '127.0.0.1');")
     store = Store(path)
-    assert store.schema_version() == len(MIGRATIONS) == 3
+    assert store.schema_version() == len(MIGRATIONS) == 4
     row = store.deployment("d1")
     assert (row.status, row.requested_by, row.uncertainty, row.client, row.activated, row.design) == \
            ("active", "127.0.0.1", None, "", 12.0, None)
@@ -73,7 +73,7 @@ def test_version_2_database_gains_the_design_column_in_place(tmp_path):
     path = tmp_path / "v2.sqlite3"
     version_2_database(path)
     store = Store(path)
-    assert store.schema_version() == 3
+    assert store.schema_version() == 4
     old = store.deployment("old")
     assert (old.status, old.design, old.summary["dof"], old.client) == ("active", None, 6, "mrrctl deploy")
     new = store.add_deployment(1, {}, {}, "bob")
@@ -92,7 +92,7 @@ def test_the_service_opens_a_version_2_database_and_deploys_on_it(tmp_path):
         state = httpx.get(f"{url}/deployment").json()
         # the old active deployment is kept (republished without a design: its controller designs it)
         assert state["active"]["id"] == "old" and state["active"]["summary"]["design_digest"] is None
-        assert httpx.get(f"{url}/health").json()["schema_version"] == 3
+        assert httpx.get(f"{url}/health").json()["schema_version"] == 4
         answer = httpx.post(f"{url}/assemblies", json=PAPER_2, headers={"Authorization": f"Bearer {SECRET}"},
                             timeout=60)
         assert answer.status_code == 202, answer.text
@@ -160,7 +160,7 @@ def test_kill_9_while_writing_leaves_a_consistent_database(tmp_path):
     assert statuses.get("active", 0) <= 1 and statuses.get("computing", 0) + statuses.get("pending", 0) <= 1
     assert statuses["superseded"] >= assemblies - 2
     store = Store(path)  # and the service opens it again
-    assert store.schema_version() == 3 and store.history(1)[0].assembly_id == assemblies
+    assert store.schema_version() == 4 and store.history(1)[0].assembly_id == assemblies
     store.close()
 
 

@@ -1,5 +1,6 @@
 """MCAP recordings (shared/recording.py, ``mrrctl record``): read back with the mcap reader, counts
-and values per channel, times, and the JSON schemas checked with jsonschema_rs."""
+and values per channel, times, the JSON schemas checked with jsonschema_rs, and the live view's
+channels (transforms decoded with the protobuf schema in the file)."""
 from __future__ import annotations
 
 import json
@@ -22,10 +23,13 @@ from services.cli import main
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, JointState, TorqueCommand, encode
+from shared.deployment import deployment_spec, local_spec
+from shared.live_view import TRANSFORMS
 from shared.plant import Plant
-from shared.recording import Recorder, record_run
+from shared.recording import RUN_GAP_S, Recorder, record_run
 from shared.simulation import load_scenario, run_scenario
-from stacks import free_port
+from stacks import free_port, scenario_deployment
+from test_view import protobuf_class, urdf_tool_pose, world_poses
 from waiting import wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,18 +42,32 @@ def _diagnostics(t: float, psd) -> Diagnostics:
 
 
 def _read(path: Path) -> dict:
-    """topic -> [(schema, channel, message, decoded JSON)] in log-time order."""
-    out = {}
+    """topic -> [(schema, channel, message, decoded)] in log-time order: JSON decoded, protobuf by
+    the message class of the channel's schema."""
+    out, classes = {}, {}
     with open(path, "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
-            out.setdefault(channel.topic, []).append((schema, channel, message, json.loads(message.data)))
+            if channel.message_encoding == "json":
+                decoded = json.loads(message.data)
+            else:
+                assert channel.message_encoding == schema.encoding == "protobuf", channel.topic
+                if schema.name not in classes:
+                    classes[schema.name] = protobuf_class(schema.name, schema.data)
+                decoded = classes[schema.name].FromString(message.data)
+            out.setdefault(channel.topic, []).append((schema, channel, message, decoded))
     return out
+
+
+def _bus_counts(records: dict) -> dict:
+    return {t: len(v) for t, v in records.items() if t.startswith("mrrctl/")}
 
 
 def _check_schemas(records: dict) -> None:
     for topic, items in records.items():
         schema, channel = items[0][0], items[0][1]
+        if topic == TRANSFORMS.topic:
+            continue  # protobuf: decoded by _read with its schema
         assert schema.encoding == "jsonschema" and channel.message_encoding == "json", topic
         document = json.loads(schema.data)
         assert jsonschema_rs.meta.is_valid(document), topic
@@ -73,8 +91,10 @@ def test_recorder_writes_one_channel_per_key_with_the_messages_and_their_times(t
         rec.state(states[0], 5.0, robot="arm2")
     records = _read(path)
     keys, other = robot_keys("arm1"), robot_keys("arm2")
-    assert {t: len(v) for t, v in records.items()} == {keys.state: 5, keys.command: 6, keys.diagnostics: 2,
-                                                       other.state: 1}
+    assert _bus_counts(records) == {keys.state: 5, keys.command: 6, keys.diagnostics: 2, other.state: 1}
+    # the live view's channels, without a deployment: no description, no transforms, no joint names
+    assert set(records) - set(_bus_counts(records)) == {"/joint_states", "/joint_commands", "/diagnostics"}
+    assert all(obj["name"] == [] for *_, obj in records["/joint_states"]) and len(records["/diagnostics"]) == 2
     for k, (_, _, message, obj) in enumerate(records[keys.state]):
         assert obj == {"seq": k + 1, "time": 0.002 * (k + 1), "q": [0.1 * (k + 1), -0.2], "qd": [1.0, 2.0 * (k + 1)],
                        "deployment_id": "d1", "status": "ok"}
@@ -138,15 +158,15 @@ def test_mrrctl_record_writes_what_the_bus_carried(tmp_path):
             proc.wait(timeout=30)
     assert proc.returncode == 0, stderr
     summary = json.loads(stdout.strip().splitlines()[-1])
-    assert summary["rejected"] == {"state": 1, "command": 0, "diagnostics": 0}
+    assert summary["rejected"] == {"state": 1, "command": 0, "diagnostics": 0, "deployment": 0}
     records = _read(out)
-    assert {t: len(v) for t, v in records.items()} == {keys.state: states, keys.command: states, keys.diagnostics: 3}
+    assert _bus_counts(records) == {keys.state: states, keys.command: states, keys.diagnostics: 3}
     assert summary["counts"] == {t: len(v) for t, v in records.items()}
     assert [obj["q"] for *_, obj in records[keys.state]] == [[0.01 * k, 0.3] for k in range(1, states + 1)]
     assert [obj["tau"] for *_, obj in records[keys.command]] == [[1.0 + k, -2.0] for k in range(1, states + 1)]
     assert [obj["psd_max"] for *_, obj in records[keys.diagnostics]] == [None, 0.1, 0.2]
-    for topic, items in records.items():
-        for _, _, message, obj in items:
+    for topic in _bus_counts(records):
+        for _, _, message, obj in records[topic]:
             assert before * 1e9 <= message.log_time <= after * 1e9, topic  # receive time
             if topic == keys.command:  # the time of the state it answers
                 assert message.publish_time == round(0.002 * obj["seq"] * 1e9)
@@ -189,7 +209,24 @@ def test_mrrctl_sim_record_holds_each_run_as_the_bus_would(tmp_path, capsys):
                                    rtol=1e-12)
         np.testing.assert_array_equal([d["kappa_c"] for d in diagnostics], r.kappa_c[::10])
         assert all(d["deployment_id"] == f"paper-5/{r.controller}" for d in diagnostics)
-        _check_schemas({k: records[k] for k in (keys.state, keys.command, keys.diagnostics)})
+    # the live view's channels: the runs one after another, each deployed; the transforms at each
+    # joint state's time are the URDF's kinematics at its position; the diagnostics carry the run's band
+    descriptions = records["/robot_description"]
+    assert [m.log_time for _, _, m, _ in descriptions] == [round(k * (0.4 + RUN_GAP_S) * 1e9)
+                                                          for k in range(len(results))]
+    urdf = descriptions[0][3]["data"]
+    states = {m.log_time: obj for _, _, m, obj in records["/joint_states"]}
+    transforms = records[TRANSFORMS.topic]
+    assert len(transforms) >= len(results) * 0.4 * 50 * 0.9  # thinned to the view's 50 Hz
+    for _, _, message, tf in transforms:
+        np.testing.assert_allclose(world_poses(tf)["tool"], urdf_tool_pose(urdf, states[message.log_time]["position"]),
+                                   atol=1e-9)
+    for r in results:
+        view = [obj for *_, obj in records["/diagnostics"] if obj["deployment_id"] == f"paper-5/{r.controller}"]
+        assert len(view) == steps // 10
+        assert [(d["psd_band_min"], d["psd_band_max"]) for d in view] == [r.psd_band or (None, None)] * len(view)
+        np.testing.assert_array_equal([d["one_plus_rho_norm"] for d in view], 1.0 + r.rho_norm[::10])
+    _check_schemas(records)
     assert main(["sim", "panda", "--duration", "0.1", "--record", str(tmp_path / "x.txt")]) == 2
     assert "--record" in capsys.readouterr().err
 
@@ -198,6 +235,48 @@ def test_offline_recording_refuses_a_plant_that_is_not_the_runs(tmp_path):
     scenario = load_scenario("paper-payload-disturbance")
     result = run_scenario(scenario, duration_s=0.05, seed=3)[0]
     other = Plant(scenario.assemblies[0], replace(scenario.plant, payload_kg=0.0))  # the run had 2 kg
+    settings = replace(scenario.control, controller=result.controller)
+    spec = local_spec(f"paper-5/{result.controller}", scenario.assemblies[0], settings)
     with Recorder(tmp_path / "x.mcap") as rec:
         with pytest.raises(InputError, match="departs from the run"):
-            record_run(rec, result, other)
+            record_run(rec, result, other, spec)
+        with pytest.raises(InputError, match="is not the run's"):
+            record_run(rec, result, other, local_spec("another", scenario.assemblies[0], settings))
+
+
+def test_mrrctl_record_follows_the_deployment_for_the_live_view_channels(tmp_path):
+    port = free_port()
+    out = tmp_path / "deployed.mcap"
+    env = {**os.environ, "MRRCTL_ZENOH_PORT": str(port), "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from services.cli import main; sys.exit(main())",
+                             "record", str(out), "--robot", "rec2", "--count", "3"],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    msg = scenario_deployment("dep-r", "paper-5")
+    q = np.array([0.3, -0.5, 0.7, 0.2, -0.4, 0.9])
+    try:
+        assert "mrrctl record:" in proc.stderr.readline()
+        session = open_session(port=port)
+        keys = robot_keys("rec2")
+        deployment, state = session.declare_publisher(keys.deployment), session.declare_publisher(keys.state)
+        wait_for(lambda: deployment.matching_status.matching and state.matching_status.matching, timeout_s=20.0)
+        deployment.put(encode(msg))
+        line = next(line for line in proc.stderr if line.startswith("mrrctl record: deployment"))
+        assert line.strip() == "mrrctl record: deployment dep-r"
+        for k in range(1, 4):
+            state.put(encode(JointState(k, 0.002 * k, q, np.zeros(6), "dep-r")))
+        stdout, stderr = proc.communicate(timeout=60)
+        session.close()
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=30)
+    assert proc.returncode == 0, stderr
+    records = _read(out)
+    assert _bus_counts(records) == {keys.state: 3}
+    (description,) = [obj["data"] for *_, obj in records["/robot_description"]]
+    model = deployment_spec(msg).model
+    assert f'name="{model.name}"' in description.split("\n")[1]
+    assert records["/joint_states"][0][3]["name"] == list(model.joint_names)
+    tf = records[TRANSFORMS.topic][0][3]
+    np.testing.assert_allclose(world_poses(tf)["tool"], urdf_tool_pose(description, q), atol=1e-9)
+    _check_schemas(records)

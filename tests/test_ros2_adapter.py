@@ -122,12 +122,12 @@ def test_states_in_assembly_order_and_commands_in_the_controllers_order(ros):
     np.testing.assert_array_equal(state.q, [STATE_Q[n] for n in ASSEMBLY_ORDER])
     np.testing.assert_array_equal(state.qd, [STATE_QD[n] for n in ASSEMBLY_ORDER])
     tau = {"shoulder": 1.0, "upper": -2.0, "elbow": 3.0, "wrist": 80.0}  # the wrist's is beyond its limit
+    before = len(ros.efforts.items)  # (another test's safe state may have sent hold efforts before d1)
     ros.session.put(ros.keys.command, encode(TorqueCommand(state.seq, np.array([tau[n] for n in ASSEMBLY_ORDER]),
                                                            "d1")))
-    effort = wait_for(lambda: ros.efforts.items and ros.efforts.items[-1])
+    wait_for(lambda: len(ros.efforts.items) > before, "the effort command")
     expected = [float(np.clip(tau[n], -TORQUE_LIMIT, TORQUE_LIMIT)) for n in CONTROLLER_ORDER]
-    np.testing.assert_allclose(effort, expected, rtol=0, atol=1e-12)
-    assert len(ros.efforts.items) == 1
+    np.testing.assert_allclose(ros.efforts.items[before:], [expected], rtol=0, atol=1e-12)
 
 
 def test_without_commands_the_watchdog_holds_the_arm_against_gravity(ros):

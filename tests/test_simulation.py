@@ -72,14 +72,14 @@ def test_claim3_kappa_rises_from_its_start_and_never_below_the_stability_bound(d
             assert r.kappa_c[k + 1] > r.kappa_c[k]
         elif psd > hi:
             assert r.kappa_c[k + 1] < r.kappa_c[k] or r.kappa_c[k + 1] <= 1 + r.rho_norm[k] + 1e-9
-    assert np.all(r.kappa_eff >= 1.0 + r.rho_norm)
+    # (kappa_eff >= 1 + ||w_ID|| of eq. 27 against drawn robots, not its own rho: tests/test_rho_reference.py)
     assert m["tuner_updates"] >= int(6.0 * 500 / 128) - 1
     assert lo == pytest.approx(2 * 2.4 ** 2 / 500) and hi == pytest.approx(2 * 2.8 ** 2 / 500)  # eq. 30
 
 
 def test_claim3_tuner_rises_from_40_into_the_band():
     """Claim 3's direction in a shortened run: kappa_C rises from 40, max PSD_m moves from below the
-    band into it, and kappa_eff never goes below 1 + ||rho|| (eq. 27). Whether it then stays in the
+    band into it (kappa_eff against eq. 27: tests/test_rho_reference.py). Whether it then stays in the
     band "most of the time" needs the full run: `mrrctl paper` reports it."""
     r = _short("paper-alternative", 20.0)["paper-5", "robust"]
     assert r.kappa_c[0] == 40.0 and r.kappa_c[-1] > 1.5 * 40.0
@@ -89,7 +89,6 @@ def test_claim3_tuner_rises_from_40_into_the_band():
     assert np.all(first < lo)
     assert np.abs(np.log(last) - centre).mean() < 0.5 * np.abs(np.log(first) - centre).mean()
     assert np.mean((last >= lo) & (last <= hi)) >= 0.3
-    assert np.all(r.kappa_eff >= 1.0 + r.rho_norm - 1e-9)
 
 
 def test_claim4_classical_robust_commands_much_larger_high_frequency_torques():
@@ -210,6 +209,27 @@ def test_psd_in_band_fraction_counts_updates_after_settling():
     assert m["kappa_floor_active_fraction"] == pytest.approx(0.3, abs=1e-3)
 
 
+def test_xi_bound_and_psd_after_entry_metrics_count_from_the_first_cycle_inside():
+    e = np.zeros((1000, 1))
+    xi = np.concatenate([np.full(100, 5.0), np.full(900, 0.5)])  # a transient above the bound 1
+    xi[500] = 2.0  # one excursion after it
+    r = replace(_synthetic(e, e, tuner_t=[1.0, 2.0, 3.0, 4.0, 6.0], psd=[5.0, 1.5, 0.5, 1.9, 1.2]),
+                xi_norm=xi, xi_bound=np.ones(1000), rho10_norm=np.full(1000, 12.0))
+    m = metrics(r)
+    assert m["xi_outside_bound_fraction"] == pytest.approx(101 / 1000)
+    assert m["xi_outside_after_transient_fraction"] == pytest.approx(1 / 900)
+    assert m["xi_norm_max"] == 5.0 and m["xi_bound_max"] == 1.0
+    assert m["psd_in_band_after_entry_fraction"] == pytest.approx(3 / 4)  # from the 2nd update on
+    assert m["kappa_floor_x10_fraction"] == 1.0  # kappa_C 10 below 1 + 12 throughout
+
+
+def test_robust_run_keeps_xi_within_eq22_after_the_transient(disturbed):
+    m = metrics(disturbed[("paper-5", "robust")])
+    assert m["xi_outside_after_transient_fraction"] == 0.0
+    assert 0.0 < m["xi_norm_max"] < m["xi_bound_max"]
+    assert m["kappa_floor_x10_fraction"] is not None
+
+
 # ---------------------------------------------------------------------------------------------
 # Scenario files
 # ---------------------------------------------------------------------------------------------
@@ -305,9 +325,12 @@ def test_cli_sim_table_and_bad_input(capsys):
 
 
 def test_cli_paper_writes_a_report_with_every_claim(tmp_path, capsys):
-    assert main(["paper", "--out", str(tmp_path), "--duration", "1"]) == 0
+    assert main(["paper", "--out", str(tmp_path), "--duration", "1", "--mc-runs", "3", "--mc-samples", "50"]) == 0
     report = (tmp_path / "report.md").read_text()
     assert "## Claims" in report
+    assert "3 Monte Carlo runs of 50 random configurations" in report
+    for name in ("paper-payload-disturbance", "panda"):  # both PSD estimators side by side
+        assert f"| {name} | paper |" in report and f"| {name} | welch |" in report
     for number in range(1, 6):
         assert f"\n| {number} | " in report
     assert "| delay 0 | delay 1 |" in report
@@ -315,7 +338,7 @@ def test_cli_paper_writes_a_report_with_every_claim(tmp_path, capsys):
         assert f"### {name}, delay 0" in report and f"### {name}, delay 1" in report
     assert "rate-limited" in report
     links = [line[line.index("(") + 1:-1] for line in report.splitlines() if line.startswith("![")]
-    assert len(links) == 8 and all((tmp_path / link).is_file() for link in links)
+    assert len(links) == 9 and all((tmp_path / link).is_file() for link in links)
     printed = capsys.readouterr().out
     assert printed.count("claim ") == 10 and printed.count("(delay 1)") == 5
 

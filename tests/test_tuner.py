@@ -125,3 +125,38 @@ def test_cutoff_above_nyquist_is_refused():
         KappaTuner(2, rate_hz=RATE, window=L, gain=0.02, sigma_u_min=2.4, sigma_u_max=2.8,
                    cutoff_hz=RATE / 2, pause_speed=0.0, kappa_init=40.0, kappa_max=100.0)
     assert err.value.where == "control.psd_cutoff_hz"
+
+
+def test_welch_estimate_is_unbiased_and_calmer_on_white_noise():
+    """tuner_psd "welch": the same 2 sigma^2 T_s (eq. 30) on white noise, the updates' scatter well
+    below the one-batch periodogram's (theory: about 1/sqrt(5) with 7 half-overlapping Hamming
+    segments); a pause empties its history, so the next update uses one batch again."""
+    rng = np.random.default_rng(8)
+    noise = rng.normal(0.0, 2.6, (200 * L, 3))
+    estimates = {}
+    for psd in ("paper", "welch"):
+        tuner = KappaTuner(3, rate_hz=RATE, window=L, gain=0.0, sigma_u_min=2.4, sigma_u_max=2.8, cutoff_hz=CUTOFF,
+                           pause_speed=0.02, kappa_init=40.0, kappa_max=1e6, psd=psd)
+        feed(tuner, noise[:4 * L])  # the Welch history filled
+        values = []
+        for k in range(4, 200):
+            feed(tuner, noise[k * L:(k + 1) * L])
+            values.append(tuner.last_psd)
+        estimates[psd] = np.array(values)
+    # max over 3 joints of PSD_m: the level is near 2 sigma^2 T_s (the max biases it up a little)
+    for v in estimates.values():
+        assert np.median(v) == pytest.approx(psd_noise_level(2.6, RATE), rel=0.15)
+    assert np.std(estimates["welch"]) < 0.6 * np.std(estimates["paper"])
+    tuner = KappaTuner(3, rate_hz=RATE, window=L, gain=0.0, sigma_u_min=2.4, sigma_u_max=2.8, cutoff_hz=CUTOFF,
+                       pause_speed=0.02, kappa_init=40.0, kappa_max=1e6, psd="welch")
+    feed(tuner, noise[:3 * L])
+    feed(tuner, noise[:1], speed=0.0)  # paused: the history is dropped
+    feed(tuner, noise[5 * L:6 * L])
+    assert tuner.last_psd == pytest.approx(float(mean_psd(noise[5 * L:6 * L], RATE, CUTOFF).max()), rel=1e-12)
+
+
+def test_unknown_psd_estimator_is_refused():
+    with pytest.raises(InputError) as err:
+        KappaTuner(3, rate_hz=RATE, window=L, gain=0.02, sigma_u_min=2.4, sigma_u_max=2.8, cutoff_hz=CUTOFF,
+                   pause_speed=0.02, kappa_init=40.0, kappa_max=1e6, psd="bartlett")
+    assert err.value.where == "control.tuner_psd"

@@ -8,6 +8,11 @@ and the torque guard (torque limits, the modules' torque-rate limit, a final fin
 with increasing seq, the deployment echo and the status, the TorqueCommand, DeploymentMsg and
 ResumeRequest subscriptions, refusal counts, and the ``alive("plant")`` liveliness token. A robot
 adapter adds only its robot's I/O and an ``accept(spec)`` hook for the deployments it can run.
+Co-located (``networked=False``), the controller runs in the plant's process
+(services.controller.host.CycleHost): commands come in through ``offer`` and deployments through
+``prepare`` (off the loop) and ``install`` (on the robot's loop thread), and the bus's command and
+deployment keys are not subscribed to.
+With MRRCTL_STAGES=1 the adapter times its stages (services/stages.py; PLANT_STAGES).
 """
 from __future__ import annotations
 
@@ -21,6 +26,7 @@ from typing import Any, Callable
 import numpy as np
 import zenoh
 
+from services import stages
 from services.bus import Mailbox, close_session, follow_deployments, on_network_thread, open_session
 from services.runtime import LimitedLog
 from shared.deployment import DeploymentSpec, deployment_spec
@@ -31,6 +37,10 @@ from shared.safety import DEFAULT_WATCHDOG_PERIODS, CommandGate, PlantDeployment
 from shared.safety import plant_deployment as deployment_of
 
 DEPLOYMENT_POLL_S = 0.2  # the deployment worker checks this often whether the adapter closed
+# wake: command put -> its callback runs; decode; guard: the gate's checks; tick_late: a wall-clock
+# period's wake-up after its due time; step: the robot's own period (MuJoCo step, robot I/O);
+# encode and put: the state's
+PLANT_STAGES = ("wake", "decode", "guard", "tick_late", "step", "encode", "put")
 
 
 def log_stderr(text: str) -> None:
@@ -52,7 +62,11 @@ def plant_deployment(msg: DeploymentMsg, accept: Callable[[DeploymentSpec], Any]
     """The deployment ``msg`` as a plant runs it: parsed and its model built once
     (``shared.deployment.deployment_spec``), then ``accept(spec)`` says whether this robot can run it:
     it returns the adapter's context (or an ``Accepted``) or raises InputError saying why not."""
-    spec = deployment_spec(msg)
+    return accepted_deployment(deployment_spec(msg), accept)
+
+
+def accepted_deployment(spec: DeploymentSpec, accept: Callable[[DeploymentSpec], Any]) -> PlantDeployment:
+    """``spec`` as a plant runs it, if ``accept(spec)`` takes it (see ``plant_deployment``)."""
     answer = accept(spec)
     if not isinstance(answer, Accepted):
         answer = Accepted(answer)
@@ -75,7 +89,7 @@ class PlantAdapter:
 
     def __init__(self, robot: str, *, accept: Callable[[DeploymentSpec], Any] | None = None,
                  on_torque: Callable[[np.ndarray, Any], None] | None = None,
-                 watchdog_periods: int = DEFAULT_WATCHDOG_PERIODS, limit_rate: bool = True,
+                 watchdog_periods: int = DEFAULT_WATCHDOG_PERIODS, limit_rate: bool = True, networked: bool = True,
                  zenoh_config=None, zenoh_port: int | None = None, log: Callable[[str], None] = log_stderr):
         self.keys = robot_keys(robot)
         self.gate = CommandGate(watchdog_periods, limit_rate)
@@ -91,17 +105,20 @@ class PlantAdapter:
         self._reported: set[str] = set()  # kinds of problem logged once already
         self._logged_drops: dict[str, int] = {}
         self._closed = threading.Event()
+        self.installed = threading.Event()  # set at each deployment switch (a robot loop waiting on it wakes)
+        self.times = stages.StageTimes(PLANT_STAGES) if stages.enabled() else None
         self.session = open_session(zenoh_config, zenoh_port)
         k = self.keys
         self._state_pub = self.session.declare_publisher(k.state, express=True, priority=zenoh.Priority.REAL_TIME)
-        # commands are checked (and, with on_torque, applied) on the receiving thread: no hand-off
-        self._command_sub = self.session.declare_subscriber(k.command, on_network_thread(self._command_arrived))
         self._resume_sub = self.session.declare_subscriber(k.resume, self._resume_arrived)
-        self._deployments = Mailbox()
-        self._deployment_subs = follow_deployments(self.session, k, self._deployments)
-        self._builder = threading.Thread(target=self._build_deployments, name=f"plant-{robot}-deployments",
-                                         daemon=True)
-        self._builder.start()
+        self._inputs: tuple = ()
+        if networked:
+            # commands are checked (and, with on_torque, applied) on the receiving thread: no hand-off
+            self._deployments = Mailbox()
+            self._inputs = (self.session.declare_subscriber(k.command, on_network_thread(self._command_arrived)),
+                            *follow_deployments(self.session, k, self._deployments))
+            threading.Thread(target=self._build_deployments, name=f"plant-{robot}-deployments", daemon=True).start()
+        self._stages = stages.serve(self.session, k.stages("plant"), self.times) if self.times else None
         self._token = self.session.liveliness().declare_token(k.alive("plant"))
 
     # --- robot side -------------------------------------------------------------------------------
@@ -121,7 +138,15 @@ class PlantAdapter:
             self._seq += 1
             tripped = self.gate.state_published(self._seq)
             self._last = JointState(self._seq, float(time_s), q, qd, self.gate.echo_id, self.gate.status)
-            self._send(encode(self._last))  # under the lock: the states go out in seq order
+            if self.times is None:
+                self._send(encode(self._last))  # under the lock: the states go out in seq order
+            else:
+                start = time.perf_counter()
+                data = encode(self._last)
+                encoded = time.perf_counter()
+                self._send(data)
+                self.times.record("encode", encoded - start)
+                self.times.record("put", time.perf_counter() - encoded)
             if tripped:
                 self._log_trip(tripped)
             return self._seq
@@ -182,13 +207,21 @@ class PlantAdapter:
     def deploy(self, msg: DeploymentMsg) -> PlantDeployment | None:
         """Run ``msg`` (what the worker does with every deployment received): None if it is the one
         running already (no resume: that needs a new id); InputError if it cannot be run."""
-        with self.lock:
-            current = self.gate.deployment
-            if current is not None and current.id == msg.id:
-                return None
-        deployment = plant_deployment(msg, self._accept)  # the model build: outside the lock
+        current = self.deployment
+        if current is not None and current.id == msg.id:
+            return None
+        return self.install(self.prepare(deployment_spec(msg)))
+
+    def prepare(self, spec: DeploymentSpec) -> PlantDeployment:
+        """The deployment ``spec`` (read once by the caller) as this robot runs it, built without the
+        lock (a simulator's rebuild); InputError if this robot cannot run it."""
+        return accepted_deployment(spec, self._accept)
+
+    def install(self, deployment: PlantDeployment) -> PlantDeployment:
+        """Switch the gate to a prepared deployment."""
         with self.lock:
             self.gate.deploy(deployment)
+        self.installed.set()
         self._log(f"plant {self.keys.robot}: deployment {deployment.id!r} accepted "
                   f"({deployment.model.dof} joints, {1.0 / deployment.period_s:g} Hz)")
         return deployment
@@ -200,8 +233,9 @@ class PlantAdapter:
 
     @property
     def deployment(self) -> PlantDeployment | None:
-        with self.lock:
-            return self.gate.deployment
+        """The current deployment (one attribute read: no lock, so that a deployment being prepared
+        does not wait for a robot loop that holds the lock)."""
+        return self.gate.deployment
 
     def status(self) -> dict:
         with self.lock:
@@ -229,8 +263,8 @@ class PlantAdapter:
         """Undeclare the adapter's own ``entities`` (its subscribers first) and this plant's, and close
         the session."""
         self._closed.set()
-        close_session(self.session, *entities, self._command_sub, self._resume_sub, *self._deployment_subs,
-                      self._token, self._state_pub)
+        close_session(self.session, *entities, *self._inputs, self._resume_sub,
+                      *((self._stages,) if self._stages else ()), self._token, self._state_pub)
 
     # --- bus side -----------------------------------------------------------------------------
     def _send(self, data: bytes) -> None:
@@ -251,12 +285,26 @@ class PlantAdapter:
                 self.gate.reject("invalid")
             self.report("invalid", f"command refused: {e}")
             return
+        if self.times is not None:  # monotonic and perf_counter: one clock on Linux
+            self.times.record("decode", time.perf_counter() - now)
+            sent = stages.sent_at(sample)
+            if sent is not None:
+                self.times.record("wake", now - sent)
+        self.offer(cmd, now)
+
+    def offer(self, cmd: TorqueCommand, now: float) -> str | None:
+        """A command (from the bus, or from a co-located controller): applied if valid (and given to
+        ``on_torque``), else refused, counted and the first of its kind logged; the refusal reason."""
         with self.lock:
+            start = time.perf_counter() if self.times is not None else 0.0
             tau, reason = self.gate.offer(cmd, now)
+            if self.times is not None:
+                self.times.record("guard", time.perf_counter() - start)
             if reason is None and self._on_torque is not None:
                 self._on_torque(tau, self.gate.deployment.context)
         if reason is not None:
             self.report(reason, f"command seq {cmd.seq} refused: {reason} (later ones are only counted)")
+        return reason
 
     def _resume_arrived(self, sample: zenoh.Sample) -> None:
         try:

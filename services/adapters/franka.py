@@ -13,6 +13,12 @@ Two things of the Franka Control Interface (FCI) shape what is sent:
   desired torque ``tau_J_d``, before every write.
 A robot error (any franka exception) stops the adapter: reported, the robot stopped, no further command.
 
+By default the controller runs in this process (``--control co-located``: 1 kHz leaves no room for a
+network hop): each state read is answered in-process by the controller's own cycle and message
+handling (services.controller.host.CycleHost) and its command written in the same period; state,
+command and diagnostics are still published, and deployments, trajectories and streamed references
+still come over the bus. ``--control networked`` takes the commands of a controller service instead.
+
     python -m services.adapters.franka --robot NAME --address 172.16.0.2
 """
 from __future__ import annotations
@@ -20,16 +26,22 @@ from __future__ import annotations
 import argparse
 import json
 import threading
+import time
 
 import numpy as np
 import pylibfranka
 
 from services.bus import end_process, service_main, stop_on_signals
+from services.controller.host import CycleHost
 from shared.deployment import DeploymentSpec
+from shared.assembly import load_assembly
 from shared.errors import InputError
+from shared.topology import chain_of
 
 from .base import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
+from .topology import TopologyPublisher
 
+CONTROLS = ("co-located", "networked")  # where the controller runs: here (default), or its own service
 FRANKA_DOF = 7
 FRANKA_RATE_HZ = 1000.0
 FRANKA_PERIOD_S = 1e-3  # libfranka kDeltaT
@@ -120,19 +132,35 @@ class FrankaAdapter:
     of a deployment, and in the safe state, the robot is not torque controlled: its own controller
     holds the pose, and the adapter only publishes its state."""
 
-    def __init__(self, robot: str, io, *, watchdog_periods: int = DEFAULT_WATCHDOG_PERIODS, zenoh_config=None,
-                 zenoh_port: int | None = None, log=log_stderr):
+    def __init__(self, robot: str, io, *, control: str = "co-located",
+                 watchdog_periods: int = DEFAULT_WATCHDOG_PERIODS, zenoh_config=None, zenoh_port: int | None = None,
+                 log=log_stderr):
+        if control not in CONTROLS:
+            raise InputError("--control", f"must be one of {list(CONTROLS)}, got {control!r}")
         self.io = io
         self._log = log
+        networked = control == "networked"
         # the torque rate is limited here, on the torque sent (gravity-free), not on the command
         self.plant = PlantAdapter(robot, accept=accept_franka, limit_rate=False, watchdog_periods=watchdog_periods,
-                                  zenoh_config=zenoh_config, zenoh_port=zenoh_port, log=log)
+                                  networked=networked, zenoh_config=zenoh_config, zenoh_port=zenoh_port, log=log)
+        self.host = None if networked else CycleHost(self.plant.session, robot, "realtime",
+                                                     plant=self.plant,
+                                                     log=lambda text: log(f"controller: {text}"))
+        if self.host is not None:
+            self.host.start()
+        self.topology = TopologyPublisher(self.plant.session, self.plant.keys, "franka")
+        self.topology.update(*chain_of(load_assembly("panda").to_dict()))  # its fixed chain: the panda assembly
 
     def cycle(self) -> None:
-        """One period: read, publish, then command the robot or leave it to its own controller."""
+        """One period: read, publish (co-located: and answer), then command the robot or leave it to
+        its own controller."""
         state = self.io.read()
         q, dq, last_desired, t = robot_state(state)
         self.plant.publish_state(q, dq, t)
+        if self.host is not None:
+            command = self.host.answer((self.plant.last_state,), time.perf_counter())
+            if command is not None:
+                self.plant.offer(command, time.monotonic())
         tau = self.plant.torque()
         if tau is None:
             if self.io.torque_control:
@@ -161,7 +189,9 @@ class FrankaAdapter:
             return 1
 
     def close(self) -> None:
-        self.plant.close()
+        if self.host is not None:
+            self.host.join()
+        self.plant.close(*self.topology.entities(), *(self.host.entities() if self.host is not None else ()))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -172,6 +202,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--watchdog", type=int, default=DEFAULT_WATCHDOG_PERIODS, metavar="N",
                    help=f"periods without a valid command before the safe state (default {DEFAULT_WATCHDOG_PERIODS})")
     p.add_argument("--zenoh", metavar="CONFIG", help="Zenoh JSON5 config (default: services.bus's)")
+    p.add_argument("--control", choices=CONTROLS, default="co-located",
+                   help="co-located: the control cycle runs in this process, in the 1 kHz loop (default); "
+                        "networked: commands come from a controller service over the bus")
 
 
 def run(args) -> int:
@@ -180,7 +213,8 @@ def run(args) -> int:
     except FRANKA_ERRORS as e:
         log_stderr(f"franka {args.robot}: cannot connect to {args.address}: {type(e).__name__}: {e}")
         return 1
-    adapter = FrankaAdapter(args.robot, io, watchdog_periods=args.watchdog, zenoh_config=args.zenoh)
+    adapter = FrankaAdapter(args.robot, io, control=args.control, watchdog_periods=args.watchdog,
+                            zenoh_config=args.zenoh)
     stop = threading.Event()
     stop_on_signals(stop)
     try:

@@ -7,6 +7,9 @@ assembly's joint order, and turns each valid TorqueCommand into a ``std_msgs/msg
 for a JointGroupEffortController (default ``/effort_controller/commands``) in that controller's joint
 order. CDR is read and written by the ``rosbags`` typestore (ROS 2 Humble message definitions).
 
+The robot's chain (its topology, services/adapters/topology.py) is configured, not discovered:
+``--library NAME --modules ID,ID,...`` is published at start (ros2_control reports joints, not modules).
+
     python -m services.adapters.ros2 --robot NAME --joints a,b,c [--command-joints c,a,b] ...
 """
 from __future__ import annotations
@@ -27,6 +30,7 @@ from shared.deployment import DeploymentSpec
 from shared.errors import InputError
 
 from .base import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
+from .topology import TopologyPublisher
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 JOINT_STATE = "sensor_msgs/msg/JointState"
@@ -164,8 +168,8 @@ class Ros2Adapter:
 
     def __init__(self, robot: str, joint_map: JointMap, *, state_topic: str = DEFAULT_STATE_TOPIC,
                  command_topic: str = DEFAULT_COMMAND_TOPIC, command_joints: tuple[str, ...] | None = None,
-                 watchdog_periods: int = DEFAULT_WATCHDOG_PERIODS, zenoh_config=None, zenoh_port: int | None = None,
-                 log=log_stderr):
+                 watchdog_periods: int = DEFAULT_WATCHDOG_PERIODS, chain: tuple[str, tuple[str, ...]] | None = None,
+                 zenoh_config=None, zenoh_port: int | None = None, log=log_stderr):
         self.joint_map = joint_map
         self.command_joints = command_joints
         # with a list of names the joint order is known before any deployment
@@ -177,9 +181,12 @@ class Ros2Adapter:
         self._command_pub = session.declare_publisher(self.command_key, express=True,
                                                       priority=zenoh.Priority.REAL_TIME)
         self._state_sub = session.declare_subscriber(self.state_key, self._ros_state)
+        self.topology = TopologyPublisher(session, self.plant.keys, "ros2")
+        if chain is not None:  # (library, module IDs) as configured
+            self.topology.update(*chain)
 
     def close(self) -> None:
-        self.plant.close(self._state_sub, self._command_pub)
+        self.plant.close(self._state_sub, self._command_pub, *self.topology.entities())
 
     def _accept(self, spec: DeploymentSpec) -> RosJoints:
         return ros_joints(self.joint_map.resolve(spec.model.joint_names), self.command_joints)
@@ -221,6 +228,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"control periods without a valid command before the safe state "
                         f"(default {DEFAULT_WATCHDOG_PERIODS})")
     p.add_argument("--zenoh", metavar="CONFIG", help="Zenoh JSON5 config (default: services.bus's)")
+    p.add_argument("--modules", metavar="ID,ID,...",
+                   help="the robot's module IDs, base first: published as its topology (needs --library)")
+    p.add_argument("--library", metavar="NAME", help="the library of --modules (deploy/libraries/NAME)")
+
+
+def module_chain(library: str | None, modules: str | None) -> tuple[str, tuple[str, ...]] | None:
+    """``--library`` and ``--modules`` as a chain (both or neither)."""
+    if (library is None) != (modules is None):
+        raise InputError("--modules", "--modules and --library go together")
+    if modules is None:
+        return None
+    ids = tuple(s.strip() for s in modules.split(","))
+    if not all(ids):
+        raise InputError("--modules", f"{modules!r} has an empty module ID")
+    return library, ids
 
 
 def run(args) -> int:
@@ -232,7 +254,8 @@ def run(args) -> int:
         joint_map = JointMap()
     command_joints = None if args.command_joints is None else joint_list(args.command_joints, "--command-joints")
     adapter = Ros2Adapter(args.robot, joint_map, state_topic=args.state_topic, command_topic=args.command_topic,
-                          command_joints=command_joints, watchdog_periods=args.watchdog, zenoh_config=args.zenoh)
+                          command_joints=command_joints, watchdog_periods=args.watchdog,
+                          chain=module_chain(args.library, args.modules), zenoh_config=args.zenoh)
     log_stderr(f"ros2 adapter {args.robot}: ROS joint states from key {adapter.state_key!r}, effort commands "
             f"to {adapter.command_key!r}")
     stop = threading.Event()

@@ -1,5 +1,7 @@
 """``mrrctl deploy FILE [--api URL]``: POST an assembly to the config_api and wait until the controller
-runs it (exit 0) or it fails (exit 1; 2 for an assembly the API rejects, naming the fault)."""
+runs it (exit 0) or it fails (exit 1; 2 for an assembly the API rejects, naming the fault: e.g. a
+setting outside its range, shared/ranges.py). The deployment's warnings (shared/feasibility.py) are
+printed after it."""
 from __future__ import annotations
 
 import argparse
@@ -74,7 +76,8 @@ def describe(record: dict) -> str:
     took = record["activated"] - record["created"]
     return (f"deployment {record['id']} of {record['assembly_name']} is active after {took:.2f} s: "
             f"{s['dof']} joints, {s['total_mass_kg']:.4g} kg, kp {gains['kp'][0]:.4g} ki {gains['ki'][0]:.4g} "
-            f"kd {gains['kd'][0]:.4g}, kappa_C {s['kappa_init']:.4g} (max {s['kappa_max']:.4g})")
+            f"kd {gains['kd'][0]:.4g}, kappa_C {s['kappa_init']:.4g} (max {s['kappa_max']:.4g})"
+            + "".join(f"\nwarning: {w}" for w in s.get("warnings", [])))
 
 
 def add_parser(subparsers) -> None:

@@ -11,6 +11,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
 
 from shared.simulation import Scenario, SimulationResult  # noqa: E402
 
@@ -121,6 +122,8 @@ def tuning(results: list[SimulationResult], title: str):
     top.legend(fontsize=8, loc="lower right")
     bottom.plot(r.t, r.kappa_c, color=COLOURS["robust"], label="κ_C (tuner)")
     bottom.plot(r.t, 1.0 + r.rho_norm, color="tab:green", lw=0.6, label="1 + ‖ρ‖")
+    if r.rho10_norm is not None:
+        bottom.plot(r.t, 1.0 + r.rho10_norm, color="tab:purple", lw=0.6, label="1 + ‖ρ×10‖ (model errors ×10)")
     _mark_disturbance(top, r)
     _mark_disturbance(bottom, r)
     bottom.set_xlabel("t [s]")
@@ -154,6 +157,33 @@ def torques_kappa(results: list[SimulationResult], title: str, joints=(0, 2)):
     axes[0].set_title(title)
     fig.tight_layout()
     return fig
+
+
+def monte_carlo(curves, title: str):
+    """Fig. 3: the running maximum of lambda_max(M0(q)) of each Monte Carlo run (rows of ``curves``)
+    against the sample count; grey between the 10th and 90th percentile over the runs."""
+    count = np.arange(1, curves.shape[1] + 1)
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    lo, mid, hi = np.percentile(curves, (10, 50, 90), axis=0)
+    ax.fill_between(count, lo, hi, color="0.8", label="10th-90th percentile")
+    ax.plot(count, mid, color=COLOURS["robust"], lw=1.0, label="median")
+    ax.plot(count, curves.min(axis=0), color="k", lw=0.6, ls=":", label="min / max over the runs")
+    ax.plot(count, curves.max(axis=0), color="k", lw=0.6, ls=":")
+    ax.set_xscale("log")
+    ax.set_xlabel("random configurations")
+    ax.set_ylabel("max λ_M(M0(q)) [kg m²]")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8, loc="lower right")
+    ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def write_monte_carlo(curves, name: str, out_dir: Path) -> Path:
+    """Fig. 3 as ``<out_dir>/fig3-monte-carlo.png``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    title = f"{name}: {curves.shape[0]} Monte Carlo runs of {curves.shape[1]:,} configurations (cf. paper Fig. 3)"
+    return _save(monte_carlo(curves, title), out_dir / "fig3-monte-carlo.png")
 
 
 FIGURES = {"error_norms": error_norms, "joint_errors": joint_errors, "error_norm": error_norm,

@@ -1,7 +1,8 @@
 """``mrrctl record OUT.mcap [--robot NAME] [--duration S | --count N]``: record a robot's state,
 command and diagnostics from the bus to MCAP (JSON messages and schemas, one channel per key), for
-Foxglove. Stops after S seconds, after N messages (all channels together), or on Ctrl-C; prints a
-JSON summary."""
+Foxglove, with the live view's channels (the deployments followed as ``mrrctl view`` does: the
+layout deploy/foxglove/mrrctl.json opens the file). Stops after S seconds, after N bus messages
+(state, command and diagnostics together), or on Ctrl-C; prints a JSON summary."""
 from __future__ import annotations
 
 import argparse
@@ -14,10 +15,11 @@ from pathlib import Path
 
 import zenoh
 
-from services.bus import close_session, open_session, stop_on_signals
+from services.bus import Mailbox, close_session, follow_deployments, open_session, stop_on_signals
+from shared.deployment import deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand, decode
+from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, decode
 from shared.recording import Recorder
 
 
@@ -47,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     keys = robot_keys(args.robot)
     lock = threading.Lock()
     done = threading.Event()
-    rejected = {"state": 0, "command": 0, "diagnostics": 0}
+    rejected = {"state": 0, "command": 0, "diagnostics": 0, "deployment": 0}
     recorder = Recorder(args.out, args.robot)
 
     def listener(kind: str, cls, add):
@@ -63,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
                 if done.is_set():
                     return
                 add(msg, t)
-                if args.count is not None and sum(recorder.counts.values()) >= args.count:
+                if args.count is not None and recorder.bus_messages >= args.count:
                     done.set()
         return received
 
@@ -72,12 +74,29 @@ def run(args: argparse.Namespace) -> int:
                    session.declare_subscriber(keys.command, listener("command", TorqueCommand, recorder.command)),
                    session.declare_subscriber(keys.diagnostics, listener("diagnostics", Diagnostics,
                                                                          recorder.diagnostics))]
+    deployments = Mailbox()
+    subscribers += follow_deployments(session, keys, deployments)
     stop_on_signals(done)
     print(f"mrrctl record: {keys.root}/{{state,command,diagnostics}} -> {args.out}", file=sys.stderr, flush=True)
     deadline = math.inf if args.duration is None else time.monotonic() + args.duration
-    while not done.wait(min(0.2, max(deadline - time.monotonic(), 0.0))):
-        if time.monotonic() >= deadline:
-            break
+    deployed = None
+    while not done.is_set() and time.monotonic() < deadline:
+        data = deployments.take(min(0.2, max(deadline - time.monotonic(), 0.0)))
+        if data is None:
+            continue
+        t = time.time()
+        try:
+            spec = deployment_spec(decode(data, DeploymentMsg))  # builds the model: outside the lock
+        except InputError as e:
+            print(f"mrrctl record: deployment refused: {e}", file=sys.stderr, flush=True)
+            with lock:
+                rejected["deployment"] += 1
+            continue
+        if spec.id != deployed:  # the current one comes both published and as a query answer
+            with lock:
+                recorder.deployment(spec, t)
+            deployed = spec.id
+            print(f"mrrctl record: deployment {spec.id}", file=sys.stderr, flush=True)
     for s in subscribers:
         s.undeclare()
     with lock:

@@ -32,7 +32,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     p.add_argument("--out", type=Path, metavar="DIR", help="also write the scenario's PNG figures here")
     p.add_argument("--record", type=Path, metavar="OUT.mcap",
-                   help="also write every run's state, command and diagnostics channels to MCAP (Foxglove)")
+                   help="also write every run's state, command and diagnostics channels to MCAP, with the "
+                        "live view's (Foxglove: the layout deploy/foxglove/mrrctl.json opens it)")
 
 
 def finite_or_none(x):

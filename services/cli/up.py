@@ -1,5 +1,7 @@
 """``mrrctl up [--lockstep] [--assembly FILE] [--robot NAME] [--port N] [--secure DIR]``: run the whole
 stack of deploy/compose.yaml (plant, controller, config_api) and deploy an assembly; Ctrl-C stops it all.
+A service that fails is restarted as the compose file says (each restart is reported); one failing
+beyond its restart limit stops the stack with exit code 1, naming it.
 
 With ``--secure DIR`` the bus is the TLS mesh of deploy/zenoh/secure/ (mutual authentication and the
 access-control policy): each service runs with its own identity, ``DIR/<service>.json5``, and the
@@ -19,6 +21,8 @@ from services.bus import CONFIG_ENV, close_session, open_session, stop_on_signal
 from services.compose import ServiceSpec, Stack, StackError, load_compose
 from services.config_api.auth import TOKEN_ENV, auth_headers, ensure_token_file, load_tokens
 from services.security.certs import IDENTITIES, make_demo_pki
+from services.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
+from services.view import view_services
 from shared.assembly import resolve_assembly
 from shared.errors import InputError
 from shared.keys import check_robot_name
@@ -35,6 +39,8 @@ def add_parser(subparsers) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--lockstep", action="store_true",
                    help="simulate as fast as the loop goes (plant steps when the command arrives)")
+    p.add_argument("--co-located", action="store_true",
+                   help="run the control cycle inside the plant process (no controller service, no hop per cycle)")
     p.add_argument("--assembly", default=DEFAULT_ASSEMBLY, metavar="FILE",
                    help=f"assembly to deploy once ready: a JSON file or a shipped name (default {DEFAULT_ASSEMBLY}); "
                         "'none' deploys nothing")
@@ -47,14 +53,23 @@ def add_parser(subparsers) -> None:
     p.add_argument("--compose", type=Path, default=COMPOSE_FILE, help="compose file (default deploy/compose.yaml)")
     p.add_argument("--secure", type=Path, metavar="DIR",
                    help="run on the TLS bus with the identities in DIR (made there first if it has none)")
+    p.add_argument("--view", action="store_true",
+                   help="also serve the live view to Foxglove (mrrctl view) on ws://127.0.0.1:VIEW_PORT")
+    p.add_argument("--view-port", type=int, default=DEFAULT_VIEW_PORT, metavar="VIEW_PORT",
+                   help=f"the live view's WebSocket port (default {DEFAULT_VIEW_PORT})")
 
 
 def stack_services(robot: str, clock: str, api_port: int, db: str | Path,
-                   compose: Path = COMPOSE_FILE) -> tuple[ServiceSpec, ...]:
-    """The services of the compose file for one robot stack (the variables its commands use)."""
+                   compose: Path = COMPOSE_FILE, co_located: bool = False) -> tuple[ServiceSpec, ...]:
+    """The services of the compose file for one robot stack (the variables its commands use).
+    ``co_located``: CONTROL=co-located (the plant runs the control cycle) and no controller service."""
     variables = {"PYTHON": sys.executable, "ROBOT": robot, "CLOCK": clock, "API_PORT": api_port,
-                 "DB": str(Path(db).resolve())}
-    return load_compose(compose, {**os.environ, **variables})
+                 "DB": str(Path(db).resolve()), "CONTROL": "co-located" if co_located else "networked"}
+    services = load_compose(compose, {**os.environ, **variables})
+    if not co_located:
+        return services
+    return tuple(dataclasses.replace(s, depends_on=tuple(d for d in s.depends_on if d != "controller"))
+                 for s in services if s.name != "controller")
 
 
 def api_token() -> str:
@@ -91,11 +106,13 @@ def run(args: argparse.Namespace) -> int:
     body = None if args.assembly == "none" else read_json(resolve_assembly(args.assembly), "--assembly")
     token_note = api_token()
     services = stack_services(args.robot, "lockstep" if args.lockstep else "realtime", args.port, args.db,
-                              args.compose)
+                              args.compose, args.co_located)
     own_config, notes = None, [token_note]
     if args.secure is not None:
         services, own_config, secure_note = secure_services(services, args.secure)
         notes.append(secure_note)
+    if args.view:
+        services += view_services(args.robot, args.view_port, own_config)
     stop = threading.Event()
     stop_on_signals(stop)
     session = open_session(own_config)

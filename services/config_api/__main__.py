@@ -1,4 +1,5 @@
-"""``python -m services.config_api --robot NAME [--host 127.0.0.1] [--port 8000] [--db PATH] [--zenoh CONFIG]``"""
+"""``python -m services.config_api --robot NAME [--host 127.0.0.1] [--port 8000] [--db PATH] [--zenoh CONFIG]
+[--max-joints N] [--topology-policy auto|confirm|off]``"""
 from __future__ import annotations
 
 import argparse
@@ -8,13 +9,16 @@ import uvicorn
 
 from services.bus import end_process, service_main
 from shared.errors import InputError
+from shared.feasibility import MAX_JOINTS
 from shared.keys import check_robot_name
+from shared.topology import DEFAULT_POLICY, POLICIES
 
 from .app import create_app
 from .auth import TOKEN_ENV, check_binding, load_tokens, token_file
 from .bus_link import BusLink
 from .deployer import Deployer
 from .store import Store
+from .topology import TopologyFollower, install
 
 DB_ENV = "MRRCTL_DB"
 
@@ -26,12 +30,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--db", default=None,
                         help=f"SQLite file (default: env {DB_ENV}, else ./mrrctl.sqlite3)")
     parser.add_argument("--zenoh", default=None, metavar="CONFIG", help="Zenoh JSON5 config (services/bus.py)")
+    parser.add_argument("--max-joints", type=int, default=MAX_JOINTS, metavar="N",
+                        help=f"refuse assemblies of more joints (default {MAX_JOINTS})")
+    parser.add_argument("--topology-policy", choices=POLICIES, default=None,
+                        help="what a topology the plant reports does: auto (deploy it), confirm (pending until "
+                             "POST /topology/{seq}/accept), off; stored for the robot (default: the stored one, "
+                             f"else {DEFAULT_POLICY})")
 
 
 def serve(args: argparse.Namespace) -> int:
     check_robot_name(args.robot)
     if not 0 < args.port < 65536:
         raise InputError("--port", f"{args.port} is not a TCP port")
+    if args.max_joints < 1:
+        raise InputError("--max-joints", f"must be at least 1, got {args.max_joints}")
     tokens = load_tokens()
     check_binding(args.host, tokens)
     if tokens.pairs:
@@ -42,7 +54,9 @@ def serve(args: argparse.Namespace) -> int:
     store = Store(args.db or os.environ.get(DB_ENV) or "mrrctl.sqlite3")
     link = BusLink(args.robot, args.zenoh)
     try:
-        app = create_app(Deployer(store, link), tokens)
+        deployer = Deployer(store, link, args.max_joints)
+        app = create_app(deployer, tokens)
+        install(app, TopologyFollower(deployer, args.topology_policy))
         uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port, log_level="info")).run()
     except KeyboardInterrupt:  # uvicorn re-raises the SIGINT it shut down on
         pass

@@ -1,6 +1,8 @@
 """What the config_api does, apart from HTTP: validate a request as every receiver reads a deployment
-(``shared.deployment.deployment_spec``), store it, make its controller design once off the event loop
-(``designed``: the Monte Carlo gains), store the design and publish the deployment with it, and follow
+(``shared.deployment.deployment_spec``) and check that it can hold itself (``shared.feasibility``:
+refused beyond ``max_joints`` or when gravity exceeds a torque limit at rest, warned when it does
+elsewhere in the joint range: the summary's ``warnings``), store it, make its controller design once
+off the event loop (``designed``: the Monte Carlo gains), store the design and publish the deployment with it, and follow
 the controller's diagnostics to know when it runs. One deployment request is handled at a time.
 
 After a restart the stored design is published again as it was (no new Monte Carlo); a stored
@@ -18,6 +20,7 @@ from shared.assembly import assembly_from_dict
 from shared.control import Deployment
 from shared.deployment import DeploymentSpec, build_deployment, deployment_spec, designed
 from shared.errors import InputError
+from shared.feasibility import MAX_JOINTS, hold_check
 from shared.library import LIBRARIES_ROOT, with_uncertainty
 from shared.library_loader import load_library
 from shared.messages import DeploymentMsg, Diagnostics, TrajectoryRequest
@@ -49,7 +52,8 @@ def summary(deployment: Deployment, design: dict) -> dict:
             "link_mass_kg": {"nominal": mass.nominal.tolist(), "lo": mass.box.lo.tolist(), "hi": mass.box.hi.tolist()},
             "gains": {"kp": gains.kp.tolist(), "ki": gains.ki.tolist(), "kd": gains.kd.tolist()},
             "kappa_init": gains.kappa_init, "kappa_max": gains.kappa_max, "lambda_m_max": gains.lambda_m_max,
-            "design_digest": design["digest"]}
+            "design_digest": design["digest"], "warnings": list(deployment.warnings),
+            "xi_bound": deployment.xi_bound}
 
 
 def shipped_library_names() -> list[str]:
@@ -84,8 +88,8 @@ def design_for(msg: DeploymentMsg) -> tuple[Deployment, dict]:
 class Deployer:
     """The store, the bus link and the deployments they describe."""
 
-    def __init__(self, store: Store, link: BusLink):
-        self.store, self.link = store, link
+    def __init__(self, store: Store, link: BusLink, max_joints: int = MAX_JOINTS):
+        self.store, self.link, self.max_joints = store, link, max_joints
         self._lock = asyncio.Lock()  # one deployment request at a time
         self._state_lock = threading.Lock()  # the two below, shared with the Zenoh thread
         self._pending: Built | None = None
@@ -137,6 +141,7 @@ class Deployer:
         draft = DeploymentMsg(id=_DRAFT, assembly=body, settings=dict(request.settings or {}), plant=plant,
                               uncertainty=uncertainty)
         spec = await asyncio.to_thread(checked, draft)
+        holding = await asyncio.to_thread(hold_check, spec.model, spec.settings, self.max_joints)  # can it hold itself?
         async with self._lock:
             assembly_id, deployment_id = self.store.add_request(body["name"], body, spec.settings.to_dict(), plant,
                                                                 requested_by, uncertainty, client)
@@ -148,7 +153,9 @@ class Deployer:
                                        f"the design failed: {type(e).__name__}: {e}")
                 raise
             with self._state_lock:
-                self.store.mark_pending(deployment_id, summary(deployment, design), design)
+                described = summary(deployment, design)
+                described["warnings"] += holding
+                self.store.mark_pending(deployment_id, described, design)
                 row = self.store.deployment(deployment_id)
                 self._pending = Built(row, deployment.model)
             self.link.publish_deployment(self.message(row))

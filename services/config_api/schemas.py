@@ -5,6 +5,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
+from shared.ranges import TRAJECTORY_RANGES
+
 STRICT = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 INT64 = 2 ** 63
 
@@ -79,6 +81,10 @@ class DeploymentSummary(BaseModel):
     design_digest: str | None = Field(None, description="sha256 of every input of the controller design (assembly, "
                                                         "settings, uncertainty, the library's files) it was made "
                                                         "from and shipped with; null: stored before designs were")
+    warnings: list[str] = Field([], description="what the deployment may not do, e.g. hold itself against gravity "
+                                                "everywhere in its joint range (shared/feasibility.py)")
+    xi_bound: float | None = Field(None, description="eq. 22: the ultimate bound on ||xi|| of the robust controller "
+                                                     "(0 for the baselines; null: stored before it was computed)")
 
 
 class AssemblyCreated(BaseModel):
@@ -131,8 +137,9 @@ class TrajectoryIn(BaseModel):
     model_config = STRICT
     kind: Literal["named", "move", "hold"]
     name: str | None = Field(None, max_length=64)
-    target: list[float] | None = Field(None, max_length=64, description="rad, one per joint")
-    duration_s: float | None = Field(None, gt=0, le=3600)
+    target: list[Annotated[float, Field(**TRAJECTORY_RANGES["target"].schema())]] | None = Field(
+        None, max_length=64, description="rad, one per joint")
+    duration_s: float | None = Field(None, **TRAJECTORY_RANGES["duration_s"].schema())
 
 
 class TrajectoryAccepted(BaseModel):

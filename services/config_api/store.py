@@ -57,6 +57,28 @@ MIGRATIONS = (
     """
     ALTER TABLE deployments ADD COLUMN design TEXT;
     """,
+    # topology discovery (services/config_api/topology.py): the chains the plant reported, and the policy
+    """
+    CREATE TABLE topologies (
+        id INTEGER PRIMARY KEY AUTOINCREMENT,
+        seq INTEGER NOT NULL,
+        detected REAL NOT NULL,
+        library TEXT NOT NULL,
+        modules TEXT NOT NULL,
+        source TEXT NOT NULL,
+        received REAL NOT NULL,
+        status TEXT NOT NULL CHECK (status IN ('current', 'pending', 'deploying', 'deployed', 'refused', 'ignored',
+                                               'superseded')),
+        reason TEXT,
+        deployment_id TEXT
+    );
+    CREATE TABLE topology_policy (
+        robot TEXT PRIMARY KEY,
+        policy TEXT NOT NULL CHECK (policy IN ('auto', 'confirm', 'off')),
+        updated REAL NOT NULL,
+        updated_by TEXT NOT NULL
+    );
+    """,
 )
 # every column of a deployment but its design (up to a few MB): what lists and summaries read
 _ROW = ("id, assembly_id, status, error, summary, settings, plant, created, activated, requested_by, uncertainty, "
@@ -87,6 +109,24 @@ class DeploymentRow:
     client: str = ""  # what the client says it is (X-Requested-By), unauthenticated
     design: dict | None = None  # the design published with it (shared.deployment.design_of); None: made before
     #                             designs were stored, not designed yet, or not read (``with_design=False``)
+
+
+@dataclass(frozen=True)
+class TopologyRow:
+    """A topology the plant reported and what became of it: ``current`` (the chain deployed already),
+    ``pending`` (waiting for POST /topology/{seq}/accept), ``deploying``, ``deployed`` (``deployment_id``),
+    ``refused`` (``reason``), ``ignored`` (policy off) or ``superseded`` (a newer one came while pending)."""
+
+    id: int
+    seq: int
+    detected: float
+    library: str
+    modules: list[str]
+    source: str
+    received: float
+    status: str
+    reason: str | None
+    deployment_id: str | None
 
 
 @dataclass(frozen=True)
@@ -184,6 +224,8 @@ class Store:
         with self._lock:
             cur = self._db.execute("UPDATE deployments SET status = 'failed', error = 'interrupted: the config_api "
                                    "stopped while computing it' WHERE status = 'computing'")
+            self._db.execute("UPDATE topologies SET status = 'refused', reason = 'interrupted: the config_api stopped "
+                             "while deploying it' WHERE status = 'deploying'")
             return cur.rowcount
 
     def mark_pending(self, deployment_id: str, summary: dict, design: dict | None = None) -> None:
@@ -258,6 +300,54 @@ class Store:
         with self._lock:
             return self._db.execute("DELETE FROM uncertainty_overrides WHERE library = ?", (library,)).rowcount > 0
 
+    # --- topologies and the topology policy ------------------------------------------------
+    def add_topology(self, seq: int, detected: float, library: str, modules: list[str], source: str, status: str,
+                     reason: str | None = None) -> TopologyRow:
+        """A newly reported topology; any older one still pending is superseded by it."""
+        with self._lock, self._transaction():
+            self._db.execute("UPDATE topologies SET status = 'superseded' WHERE status = 'pending'")
+            cur = self._db.execute("INSERT INTO topologies (seq, detected, library, modules, source, received, status, "
+                                   "reason) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                                   (seq, detected, library, json.dumps(modules), source, time.time(), status, reason))
+            row_id = int(cur.lastrowid)
+        return self.topology(row_id)
+
+    def set_topology_status(self, row_id: int, status: str, reason: str | None = None,
+                            deployment_id: str | None = None) -> TopologyRow:
+        with self._lock:
+            self._db.execute("UPDATE topologies SET status = ?, reason = ?, deployment_id = ? WHERE id = ?",
+                             (status, reason, deployment_id, row_id))
+        return self.topology(row_id)
+
+    def topology(self, row_id: int) -> TopologyRow | None:
+        return self._one_topology("SELECT * FROM topologies WHERE id = ?", (row_id,))
+
+    def pending_topology(self) -> TopologyRow | None:
+        return self._one_topology("SELECT * FROM topologies WHERE status = 'pending' ORDER BY id DESC LIMIT 1", ())
+
+    def topologies(self, limit: int) -> list[TopologyRow]:
+        """The newest first."""
+        with self._lock:
+            rows = self._db.execute("SELECT * FROM topologies ORDER BY id DESC LIMIT ?", (limit,)).fetchall()
+        return [_topology_row(r) for r in rows]
+
+    def _one_topology(self, sql: str, params: tuple) -> TopologyRow | None:
+        with self._lock:
+            row = self._db.execute(sql, params).fetchone()
+        return None if row is None else _topology_row(row)
+
+    def topology_policy(self, robot: str) -> tuple[str, float, str] | None:
+        """(policy, updated, updated_by) of this robot, None if never set."""
+        with self._lock:
+            row = self._db.execute("SELECT * FROM topology_policy WHERE robot = ?", (robot,)).fetchone()
+        return None if row is None else (row["policy"], row["updated"], row["updated_by"])
+
+    def set_topology_policy(self, robot: str, policy: str, updated_by: str) -> None:
+        with self._lock:
+            self._db.execute("INSERT INTO topology_policy (robot, policy, updated, updated_by) VALUES (?, ?, ?, ?) "
+                             "ON CONFLICT (robot) DO UPDATE SET policy = excluded.policy, updated = excluded.updated, "
+                             "updated_by = excluded.updated_by", (robot, policy, time.time(), updated_by))
+
     @contextmanager
     def _transaction(self):
         self._db.execute("BEGIN IMMEDIATE")
@@ -277,3 +367,9 @@ def _deployment_row(row: sqlite3.Row) -> DeploymentRow:
         activated=row["activated"], requested_by=row["requested_by"],
         uncertainty=None if row["uncertainty"] is None else json.loads(row["uncertainty"]), client=row["client"],
         design=json.loads(row["design"]) if "design" in row.keys() and row["design"] is not None else None)
+
+
+def _topology_row(row: sqlite3.Row) -> TopologyRow:
+    return TopologyRow(id=row["id"], seq=row["seq"], detected=row["detected"], library=row["library"],
+                       modules=json.loads(row["modules"]), source=row["source"], received=row["received"],
+                       status=row["status"], reason=row["reason"], deployment_id=row["deployment_id"])

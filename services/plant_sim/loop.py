@@ -19,6 +19,15 @@ relabels. The plant spec's ``watchdog_periods`` is the deployment's watchdog.
 In the safe state (states: "safe_stop", deployment id "") the plant advances at the wall-clock rate
 under the gate's hold torque g0(q) - D qd (D = 0.5 tau_max / qd_max; D dt / M_ii < 0.5 for the
 shipped robots at 1 kHz: a stable brake) until a fresh deployment or a ResumeRequest.
+
+The chain the plant runs is its topology (services/adapters/topology.py), published with the first
+state of every robot whose modules differ; ``mrrctl plant reconfigure`` swaps it live (reconfigure.py).
+
+``--control co-located``: the controller runs in this process (services.controller.host.CycleHost,
+the controller service's own message handling): each state published is answered in-process, its
+command published and offered to the gate at once, with no hop; deployments, trajectories, streamed
+references and diagnostics travel on the usual keys. In lockstep the plant then steps as soon as the
+command is made.
 """
 from __future__ import annotations
 
@@ -30,7 +39,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from services.adapters.base import Accepted, PlantAdapter
+from services.adapters.topology import TopologyPublisher
 from services.bus import end_process, stop_on_signals
+from services.controller.host import CycleHost
+from services.plant_sim.reconfigure import Reconfigurer
 from services.runtime import tune_for_latency
 from shared.assembly import load_assembly
 from shared.deployment import DeploymentSpec, plant_spec_of
@@ -39,8 +51,10 @@ from shared.keys import robot_keys
 from shared.messages import DeploymentMsg
 from shared.plant import Plant
 from shared.plant_spec import PlantSpec
+from shared.topology import chain_of
 
 CLOCKS = ("realtime", "lockstep")
+CONTROLS = ("networked", "co-located")  # where the controller runs: its own service on the bus, or here
 REPUBLISH_S = 0.1  # lockstep: re-publish the waiting state this often (late joiners, lost samples)
 # lockstep: the plant does not advance without a command, so no stale command is ever applied; the
 # watchdog only has to notice a dead or hung controller, and must not latch on a scheduler stall of a
@@ -48,6 +62,7 @@ REPUBLISH_S = 0.1  # lockstep: re-publish the waiting state this often (late joi
 LOCKSTEP_WATCHDOG_MIN_S = 0.5
 MAX_LAG_PERIODS = 10  # realtime: when this far behind the wall clock, skip ahead instead of catching up
 DROP_LOG_S = 1.0  # refused-command counts are logged at most this often, when they changed
+IDLE_S = 0.005  # without a robot yet, the loop looks again this often
 
 
 def log(message: str) -> None:
@@ -63,6 +78,9 @@ def add_arguments(parser) -> None:
                         help="PlantSpec JSON used when a deployment carries no plant spec")
     parser.add_argument("--assembly", metavar="ASSEMBLY",
                         help="start with this robot (deployment_id '') instead of waiting for a deployment")
+    parser.add_argument("--control", choices=CONTROLS, default="networked",
+                        help="networked: the controller service answers the states over the bus; co-located: "
+                             "the same control cycle runs in this process (default networked)")
 
 
 def load_plant_spec(path: Path | None) -> PlantSpec:
@@ -88,17 +106,24 @@ class SimPlant:
     """The MuJoCo robot on a PlantAdapter. Every plant access holds ``adapter.lock``: the lockstep
     step runs in the command callback (a Zenoh thread), the clock on the thread calling ``run``."""
 
-    def __init__(self, robot: str, clock: str, default_spec: PlantSpec, *, zenoh_config=None,
-                 zenoh_port: int | None = None, log=log):
+    def __init__(self, robot: str, clock: str, default_spec: PlantSpec, *, control: str = "networked",
+                 zenoh_config=None, zenoh_port: int | None = None, log=log):
         if clock not in CLOCKS:
             raise InputError("--clock", f"must be one of {list(CLOCKS)}, got {clock!r}")
+        if control not in CONTROLS:
+            raise InputError("--control", f"must be one of {list(CONTROLS)}, got {control!r}")
         self.clock, self.default_spec, self._log = clock, default_spec, log
         self.stop = threading.Event()
         self._shown: SimRobot | None = None  # the robot whose states are on the bus
         self._q = self._qd = None  # its latest measured state
+        networked = control == "networked"
         self.adapter = PlantAdapter(robot, accept=self._accept, watchdog_periods=default_spec.watchdog_periods,
-                                    on_torque=self._lockstep_step if clock == "lockstep" else None,
-                                    zenoh_config=zenoh_config, zenoh_port=zenoh_port, log=log)
+                                    on_torque=self._lockstep_step if clock == "lockstep" and networked else None,
+                                    networked=networked, zenoh_config=zenoh_config, zenoh_port=zenoh_port, log=log)
+        self.host = None if networked else CycleHost(self.adapter.session, robot, clock,
+                                                     plant=self.adapter)
+        self.topology = TopologyPublisher(self.adapter.session, self.adapter.keys, "plant_sim")
+        self.reconfigurer = Reconfigurer(self, self._log)
 
     @property
     def robot(self) -> SimRobot | None:
@@ -123,9 +148,26 @@ class SimPlant:
         self._shown = robot
         self._q, self._qd = robot.plant.measure()
         self.adapter.publish_state(self._q, self._qd, robot.plant.time)
+        if self.host is not None:
+            self._answer_here()
+
+    def _answer_here(self) -> None:
+        """Co-located: the cycle answers the state just published; its command goes to the gate."""
+        command = self.host.answer((self.adapter.last_state,), time.perf_counter())
+        if command is not None:
+            self.adapter.offer(command, time.monotonic())
+
+    def _answered(self) -> bool:
+        """Co-located: the latest state's command is in (lockstep: step now)."""
+        gate = self.adapter.gate
+        return self.host is not None and gate.mode == "running" and gate.last_command_seq == gate.latest_seq
 
     def _step(self, robot: SimRobot, tau) -> None:
+        times = self.adapter.times
+        start = time.perf_counter() if times is not None else 0.0
         robot.plant.step(tau)
+        if times is not None:
+            times.record("step", time.perf_counter() - start)
         self._publish(robot)
 
     def _lockstep_step(self, tau, robot: SimRobot) -> None:
@@ -141,10 +183,11 @@ class SimPlant:
                 return False
             if robot is not self._shown:  # a new robot, at rest: its first state
                 self._publish(robot)
+                self.topology.update(*chain_of(robot.key[0]))  # the chain it detects, if it changed
                 return True
             if self.clock == "lockstep":
                 a.wall_clock_watchdog(LOCKSTEP_WATCHDOG_MIN_S)
-            tau = a.torque() if self.clock == "realtime" else None
+            tau = a.torque() if self.clock == "realtime" or self._answered() else None
             if tau is not None:
                 self._step(robot, tau)
             elif a.mode == "safe":
@@ -152,14 +195,24 @@ class SimPlant:
             elif (self.clock == "realtime" or a.state_outdated
                   or time.monotonic() - a.last_publish >= REPUBLISH_S):
                 a.republish()  # waiting: brakes on until the first command for this robot
+                if self.host is not None:
+                    self._answer_here()
+            elif self.host is not None:
+                self._answer_here()  # the cycle may have switched to the deployment it waits for
             return True
 
     def run(self) -> None:
+        if self.host is not None:
+            self.host.start()
+        times = self.adapter.times
         next_tick = next_drop_log = time.monotonic()
         while not self.stop.is_set():
             shown = self._shown
-            if not self.cycle():
-                self.stop.wait(0.05)
+            if not self.cycle():  # no robot yet
+                if self.host is not None:
+                    self.host.poll()  # a first deployment handed over
+                self.adapter.installed.wait(IDLE_S)
+                self.adapter.installed.clear()
                 continue
             now = time.monotonic()
             if now >= next_drop_log:
@@ -167,18 +220,27 @@ class SimPlant:
                 next_drop_log = now + DROP_LOG_S
             period = self.adapter.deployment.period_s
             if self.clock == "lockstep" and self.adapter.mode != "safe":
-                self.stop.wait(min(0.02, self.adapter.gate.watchdog_periods * period / 4))
+                if self.host is None:  # the plant steps on the commands' thread; a new robot shows at once
+                    self.adapter.installed.wait(min(0.02, self.adapter.gate.watchdog_periods * period / 4))
+                    self.adapter.installed.clear()
+                elif not self._answered():
+                    self.stop.wait(period)  # e.g. the controller is switching deployments
                 continue
             # a new robot, or after lockstep waiting or a lag of MAX_LAG_PERIODS: the clock restarts now
             late = now - next_tick
             next_tick = (now if self._shown is not shown or late > MAX_LAG_PERIODS * period else next_tick) + period
             if next_tick > now:
                 time.sleep(next_tick - now)
+                if times is not None:
+                    times.record("tick_late", time.monotonic() - next_tick)
         self.adapter.log_dropped()
 
     def close(self) -> None:
         self.stop.set()
-        self.adapter.close()
+        if self.host is not None:
+            self.host.join()
+        self.adapter.close(*self.reconfigurer.entities(), *self.topology.entities(),
+                           *(self.host.entities() if self.host is not None else ()))
 
 
 def run(args) -> int:
@@ -186,7 +248,7 @@ def run(args) -> int:
     robot_keys(args.robot)  # bad input fails before the session opens
     spec = load_plant_spec(args.plant_spec)
     assembly = load_assembly(args.assembly) if args.assembly else None
-    sim = SimPlant(args.robot, args.clock, spec, zenoh_config=args.zenoh)
+    sim = SimPlant(args.robot, args.clock, spec, control=args.control, zenoh_config=args.zenoh)
     stop_on_signals(sim.stop)
     try:
         tune_for_latency()

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import ipaddress
 import os
 import re
 import secrets
@@ -96,16 +97,24 @@ def make_ca(outdir: Path, common_name: str = "mrrctl demo CA", days: int = CERT_
     return pair
 
 
-def issue_certificate(ca: CertPair, outdir: Path, common_name: str, days: int = CERT_DAYS) -> CertPair:
-    """A certificate for ``common_name`` signed by ``ca``: ``outdir/<cn>.pem`` and ``outdir/<cn>-key.pem``."""
+def issue_certificate(ca: CertPair, outdir: Path, common_name: str, days: int = CERT_DAYS,
+                      addresses: tuple[str, ...] = ()) -> CertPair:
+    """A certificate for ``common_name`` signed by ``ca``: ``outdir/<cn>.pem`` and ``outdir/<cn>-key.pem``;
+    valid for localhost, 127.0.0.1 and the IP ``addresses`` (e.g. a router's on another host)."""
     _check_name(common_name)
+    for a in addresses:
+        try:
+            ipaddress.ip_address(a)
+        except ValueError:
+            raise InputError("certs addresses", f"{a!r} is not an IP address") from None
+    config = OPENSSL_CONFIG.replace("IP:127.0.0.1", ", ".join(["IP:127.0.0.1", *(f"IP:{a}" for a in addresses)]))
     _check_days(days)
     outdir = Path(outdir).resolve()
     outdir.mkdir(parents=True, exist_ok=True)
     pair = CertPair(outdir / f"{common_name}.pem", outdir / f"{common_name}-key.pem")
     with tempfile.TemporaryDirectory() as tmp:
         cnf, csr = Path(tmp) / "openssl.cnf", Path(tmp) / "request.csr"
-        cnf.write_text(OPENSSL_CONFIG)
+        cnf.write_text(config)
         _openssl(["req", "-new", *NEW_EC_KEY, "-config", str(cnf), "-subj", f"/CN={common_name}",
                   "-keyout", str(pair.private_key), "-out", str(csr)], Path(tmp))
         _openssl(["x509", "-req", "-in", str(csr), "-CA", str(ca.certificate), "-CAkey", str(ca.private_key),

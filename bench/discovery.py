@@ -1,0 +1,93 @@
+"""Discovery benchmark: from a topology change detected on the plant to the first TorqueCommand of the
+deployment config_api makes of it (policy auto), on the shipped lockstep stack: paper-5 following its
+named trajectory, reconfigured live to paper-2 and back (``mrrctl plant reconfigure``'s request);
+the detection time is the Topology's own stamp, the command's the bench's wall clock on arrival (one
+machine, one clock). Target: median <= 1 s."""
+from __future__ import annotations
+
+import io
+import json
+import os
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+from services.bus import close_session, open_session, wait_alive
+from services.cli.deploy import deploy_and_wait
+from services.cli.up import stack_services
+from services.compose import Stack, free_port
+from services.config_api.auth import auth_headers
+from shared.keys import robot_keys
+from shared.messages import ReconfigureRequest, Topology, TorqueCommand, decode, encode
+
+ROOT = Path(__file__).resolve().parents[1]
+CHAINS = {"paper-2": ["1", "21", "4", "22", "5", "23"], "paper-5": ["1", "21", "4", "22", "8", "5", "23", "16"]}
+TIMEOUT_S = 30.0
+
+
+def discovery_ms(swaps: int = 4) -> float:
+    """The median of ``swaps`` reconfigurations, detection -> first command of the new deployment, ms."""
+    return statistics.median(discovery(swaps)["samples_ms"])
+
+
+def discovery(swaps: int = 4) -> dict:
+    keys = robot_keys("bench-discovery")
+    with tempfile.TemporaryDirectory(prefix="mrrctl-bench-") as tmp:
+        api_port, bus_port = free_port(), free_port()
+        env = {**os.environ, "MRRCTL_ZENOH_PORT": str(bus_port), "PYTHONUNBUFFERED": "1"}
+        session = open_session(port=bus_port)
+        stack = Stack(stack_services(keys.robot, "lockstep", api_port, Path(tmp) / "d.sqlite3"), env=env,
+                      out=io.StringIO(), colour=False, liveliness=lambda key: wait_alive(session, key, 0.0))
+        api, headers = f"http://127.0.0.1:{api_port}", auth_headers()
+        topologies: list[Topology] = []
+        commands: dict[str, float] = {}  # deployment id -> wall-clock arrival of its first command
+        changed = threading.Condition()
+
+        def on_topology(sample) -> None:
+            with changed:
+                topologies.append(decode(sample.payload.to_bytes(), Topology))
+                changed.notify_all()
+
+        def on_command(sample) -> None:
+            t = time.time()
+            commands.setdefault(decode(sample.payload.to_bytes(), TorqueCommand).deployment_id, t)
+
+        subs = (session.declare_subscriber(keys.topology, on_topology),
+                session.declare_subscriber(keys.command, on_command))
+        try:
+            stack.start()
+            body = json.loads((ROOT / "deploy" / "assemblies" / "paper-5.json").read_text())
+            data = json.loads((ROOT / "deploy" / "scenarios" / "paper-assemblies.json").read_text())
+            deploy_and_wait(api, {**body, "settings": data["control"], "plant": data["plant"]}, 60.0, "bench")
+            httpx.put(f"{api}/topology/policy", json={"policy": "auto"}, headers=headers).raise_for_status()
+            httpx.post(f"{api}/trajectory", json={"kind": "named", "name": "paper"}, headers=headers).raise_for_status()
+            samples = []
+            for k in range(swaps):
+                modules = CHAINS["paper-2" if k % 2 == 0 else "paper-5"]
+                session.put(keys.reconfigure, encode(ReconfigureRequest(modules)))
+                with changed:
+                    if not changed.wait_for(lambda: topologies and topologies[-1].modules == modules, TIMEOUT_S):
+                        raise RuntimeError(f"no topology {modules} within {TIMEOUT_S} s")
+                    detected = topologies[-1]
+                deadline = time.monotonic() + TIMEOUT_S
+                while (row := httpx.get(f"{api}/topology").json()["detected"])["seq"] != detected.seq or \
+                        row["deployment_id"] not in commands:
+                    if time.monotonic() > deadline:
+                        raise RuntimeError(f"topology {detected.seq} not deployed and running: {row}")
+                    time.sleep(0.01)
+                samples.append((commands[row["deployment_id"]] - detected.time) * 1e3)
+        finally:
+            for sub in subs:
+                sub.undeclare()
+            stack.stop()
+            close_session(session)
+    return {"samples_ms": samples, "median_ms": statistics.median(samples),
+            "what": "topology detected on the plant -> first TorqueCommand of its deployment (policy auto)"}
+
+
+if __name__ == "__main__":
+    print(json.dumps(discovery()))

@@ -1,0 +1,174 @@
+"""The live view: a Foxglove WebSocket server (foxglove-sdk) that follows one robot's bus keys and
+publishes the channels of shared/live_view.py; the robot description also as the parameter
+``/robot_description``. ``python -m services.view --robot mrr [--port 8765]`` (or ``mrrctl view``);
+it prints ``mrrctl view: serving ws://HOST:PORT`` once it listens."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import threading
+import time
+from pathlib import Path
+
+import foxglove
+import zenoh
+from foxglove import Channel, Parameter, Schema
+from foxglove.websocket import Capability
+
+from services.bus import CONFIG_ENV, Mailbox, close_session, end_process, follow_deployments, open_session, service_main, \
+    stop_on_signals
+from services.compose import ServiceSpec, load_compose
+from shared.deployment import deployment_spec
+from shared.errors import InputError
+from shared.keys import robot_keys
+from shared.live_view import CHANNELS, JOINT_COMMANDS, JOINT_STATES, ROBOT_DESCRIPTION, LiveView, Payload, \
+    ViewChannel
+from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, decode
+
+DEFAULT_PORT = 8765
+COMPOSE_FILE = Path(__file__).resolve().parents[1] / "deploy" / "foxglove" / "compose.yaml"
+DESCRIPTION_PARAMETER = "/robot_description"  # where Foxglove's 3D panel looks for a URDF parameter
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--robot", default="mrr", help="robot name (default mrr)")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT,
+                   help=f"WebSocket port (default {DEFAULT_PORT}; 0 picks a free one)")
+    p.add_argument("--zenoh", metavar="CONFIG", help="Zenoh JSON5 config (default: services.bus's)")
+
+
+class ViewServer:
+    """The Foxglove server of one robot's live view: bus messages in (Zenoh callbacks), channel
+    messages out. A client that subscribes to the description gets the current one again."""
+
+    def __init__(self, robot: str, host: str, port: int, zenoh_config: str | None = None):
+        if not 0 <= port < 65536:
+            raise InputError("--port", f"{port} is not a TCP port (0 picks a free one)")
+        self.keys = robot_keys(robot)
+        self.view = LiveView()
+        self.rejected = {"state": 0, "command": 0, "diagnostics": 0, "deployment": 0}
+        self._lock = threading.Lock()
+        self._resend = threading.Event()
+        self._deployments = Mailbox()
+        self._channels = {c: Channel(c.topic, schema=Schema(name=c.schema_name, encoding=c.schema_encoding,
+                                                              data=c.schema), message_encoding=c.message_encoding)
+                          for c in CHANNELS}
+        try:
+            self.server = foxglove.start_server(name=f"mrrctl {robot}", host=host, port=port,
+                                                capabilities=[Capability.Parameters], server_listener=self)
+        except RuntimeError as e:  # FoxgloveError: e.g. the port is taken
+            raise InputError("--port", f"cannot listen on {host}:{port}: {e}") from None
+        self.session = open_session(zenoh_config)
+        self._entities = [
+            self.session.declare_subscriber(self.keys.state, self._listener("state", JointState, self.view.state,
+                                                                            JOINT_STATES)),
+            self.session.declare_subscriber(self.keys.command, self._listener("command", TorqueCommand,
+                                                                              self.view.command, JOINT_COMMANDS)),
+            self.session.declare_subscriber(self.keys.diagnostics, self._listener("diagnostics", Diagnostics,
+                                                                                  self.view.diagnostics)),
+            *follow_deployments(self.session, self.keys, self._deployments)]
+
+    # --- the Foxglove server's listener ------------------------------------------------------
+    def on_subscribe(self, client, channel) -> None:
+        if channel.topic == ROBOT_DESCRIPTION.topic:
+            self._resend.set()  # sent by the loop thread, once this subscription is in place
+
+    def on_get_parameters(self, client, param_names: list[str], request_id: str | None = None) -> list[Parameter]:
+        with self._lock:
+            active = self.view.active
+        if active is None or (param_names and DESCRIPTION_PARAMETER not in param_names):
+            return []
+        return [Parameter(DESCRIPTION_PARAMETER, value=active.description)]
+
+    # --- bus input ----------------------------------------------------------------------------
+    def _listener(self, kind: str, cls, convert, thinned: ViewChannel | None = None):
+        """A subscriber callback; a message of a ``thinned`` channel that would not be sent is not decoded."""
+        def received(sample: zenoh.Sample) -> None:
+            t = time.time()
+            if thinned is not None:
+                with self._lock:
+                    if not self.view.due(thinned, t):
+                        return
+            try:
+                msg = decode(sample.payload.to_bytes(), cls)
+            except InputError:
+                with self._lock:
+                    self.rejected[kind] += 1
+                return
+            with self._lock:
+                self._log(convert(msg, t))
+        return received
+
+    def _log(self, payloads: list[Payload]) -> None:
+        for p in payloads:
+            self._channels[p.channel].log(p.data, log_time=int(p.time * 1e9))
+
+    def _deploy(self, data: bytes) -> None:
+        try:
+            msg = decode(data, DeploymentMsg)
+            spec = deployment_spec(msg)  # builds the model: outside the lock
+        except InputError as e:
+            print(f"mrrctl view: deployment refused: {e}", file=sys.stderr, flush=True)
+            with self._lock:
+                self.rejected["deployment"] += 1
+            return
+        with self._lock:
+            if self.view.active is not None and self.view.active.id == spec.id:
+                return  # the same one again (a query answer after the published message, or vice versa)
+            self._log(self.view.deploy(spec, time.time()))
+            description = self.view.active.description
+        self.server.publish_parameter_values([Parameter(DESCRIPTION_PARAMETER, value=description)])
+        print(f"mrrctl view: deployment {spec.id} ({spec.model.name}, {spec.model.dof} joints)", file=sys.stderr,
+              flush=True)
+
+    def run(self, stop: threading.Event) -> None:
+        """Take deployments and resend the description on request, until ``stop``."""
+        while not stop.is_set():
+            data = self._deployments.take(0.1)
+            if data is not None:
+                self._deploy(data)
+            if self._resend.is_set():
+                self._resend.clear()
+                with self._lock:
+                    if self.view.active is not None:
+                        self._log([self.view.description(time.time())])
+
+    def close(self) -> None:
+        close_session(self.session, *self._entities)
+        self.server.stop()
+        print(f"mrrctl view: stopped; messages refused: {self.rejected}", file=sys.stderr, flush=True)
+
+
+def view_services(robot: str, port: int, zenoh_config: Path | None = None) -> tuple[ServiceSpec, ...]:
+    """The live view as a service of ``mrrctl up`` (deploy/foxglove/compose.yaml), on the bus of
+    ``zenoh_config`` if given (the launcher's identity on the secure bus)."""
+    if not 0 < port < 65536:
+        raise InputError("--view-port", f"{port} is not a TCP port")
+    services = load_compose(COMPOSE_FILE, {**os.environ, "PYTHON": sys.executable, "ROBOT": robot, "VIEW_PORT": port})
+    if zenoh_config is None:
+        return services
+    return tuple(dataclasses.replace(s, environment={**s.environment, CONFIG_ENV: str(zenoh_config)})
+                 for s in services)
+
+
+def run(args: argparse.Namespace) -> int:
+    stop = threading.Event()
+    stop_on_signals(stop)
+    view = ViewServer(args.robot, args.host, args.port, args.zenoh)
+    try:
+        print(f"mrrctl view: serving ws://{args.host}:{view.server.port} for {view.keys.root}/*", flush=True)
+        view.run(stop)
+    finally:
+        view.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    return service_main("services.view", __doc__.splitlines()[0], add_arguments, run, argv)
+
+
+if __name__ == "__main__":
+    end_process(main())

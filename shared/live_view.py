@@ -1,0 +1,297 @@
+"""The live view's Foxglove channels (``mrrctl view``, and the recordings of shared/recording.py):
+bus messages in, channel payloads out. Pure: no server, no file, time passed in.
+
+Channels (``CHANNELS``): ``/joint_states`` and ``/joint_commands`` (JSON), ``/tf``
+(foxglove.FrameTransforms, protobuf: the links' transforms from Pinocchio's forward kinematics, one
+per URDF joint, parent link -> child link), ``/robot_description`` (the active deployment's URDF as
+``{"data": urdf}``, schema std_msgs/String as Foxglove's URDF layer reads a topic) and
+``/diagnostics`` (JSON, plot-ready: per-joint tracking error, kappa_C, kappa_eff, 1 + ||rho||,
+max PSD_m and its band, loop latency, drops, mode, rate-limited cycles). The state-rate channels
+are thinned to ``rate_hz`` (log time); the description is sent on each deployment. ``layout()`` is
+the Foxglove layout of these channels, shipped as deploy/foxglove/mrrctl.json.
+"""
+from __future__ import annotations
+
+import json
+import math
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+
+import numpy as np
+import foxglove.layouts as fl
+import pinocchio as pin
+from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
+
+from .deployment import DeploymentSpec
+from .dynamics import pinocchio_model
+from .errors import InputError
+from .messages import MODES, PLANT_STATUSES, Diagnostics, JointState, TorqueCommand
+from .model import RobotModel
+from .tuner import psd_noise_level
+from .urdf import BASE_LINK, WORLD_LINK, urdf_string
+
+VIEW_RATE_HZ = 50.0  # joint states, transforms and commands at most this often (the bus carries 500 Hz)
+JOINT_RADIUS_M = 0.04  # the primitive shapes of the description: a cylinder per joint axis,
+SEGMENT_RADIUS_M = 0.025  # and one from each link's origin to the next joint (the modules ship no meshes)
+_JOINT_COLOUR, _SEGMENT_COLOUR = "0.95 0.55 0.1 1", "0.55 0.6 0.7 1"
+
+
+@dataclass(frozen=True)
+class ViewChannel:
+    """One Foxglove channel: its topic, message encoding and schema."""
+
+    topic: str
+    message_encoding: str  # "json" | "protobuf"
+    schema_name: str
+    schema_encoding: str  # "jsonschema" | "protobuf"
+    schema: bytes
+
+
+@dataclass(frozen=True)
+class Payload:
+    """One message for a channel, logged at ``time`` (s)."""
+
+    channel: ViewChannel
+    data: bytes
+    time: float
+
+
+_NUMBER, _NUMBERS, _COUNT = {"type": "number"}, {"type": "array", "items": {"type": "number"}}, \
+    {"type": "integer", "minimum": 0}
+_STRING, _OPTIONAL_NUMBER = {"type": "string"}, {"type": ["number", "null"]}
+_NAMES = {"type": "array", "items": {"type": "string"}}
+
+
+def _json_channel(topic: str, title: str, description: str, properties: dict) -> ViewChannel:
+    schema = {"title": title, "description": description, "type": "object", "properties": properties,
+              "required": list(properties), "additionalProperties": False}
+    return ViewChannel(topic, "json", title, "jsonschema", json.dumps(schema).encode())
+
+
+_TF = FrameTransforms.get_schema()
+JOINT_STATES = _json_channel("/joint_states", "mrrctl.view.JointStates", "measured joint state (rad, rad/s)", {
+    "seq": _COUNT, "time": _NUMBER, "deployment_id": _STRING, "status": {"type": "string", "enum": list(PLANT_STATUSES)},
+    "name": _NAMES, "position": _NUMBERS, "velocity": _NUMBERS})
+JOINT_COMMANDS = _json_channel("/joint_commands", "mrrctl.view.JointCommands", "commanded joint torques (N m)", {
+    "seq": _COUNT, "deployment_id": _STRING, "name": _NAMES, "effort": _NUMBERS})
+TRANSFORMS = ViewChannel("/tf", "protobuf", _TF.name, _TF.encoding, bytes(_TF.data))
+ROBOT_DESCRIPTION = _json_channel("/robot_description", "std_msgs/String", "the active deployment's URDF",
+                                  {"data": _STRING})
+DIAGNOSTICS = _json_channel("/diagnostics", "mrrctl.view.Diagnostics", "the controller's diagnostics, plot-ready", {
+    "time": _NUMBER, "deployment_id": _STRING, "mode": {"type": "string", "enum": list(MODES)},
+    "error_norm": _NUMBER, "joint_error": _NUMBERS, "kappa_c": _NUMBER, "kappa_eff": _NUMBER, "rho_norm": _NUMBER,
+    "one_plus_rho_norm": _NUMBER, "psd_max": _OPTIONAL_NUMBER, "psd_band_min": _OPTIONAL_NUMBER,
+    "psd_band_max": _OPTIONAL_NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
+    "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT}, "dropped_total": _COUNT,
+    "rate_limited": _COUNT, "flags": _NAMES})
+CHANNELS = (JOINT_STATES, JOINT_COMMANDS, TRANSFORMS, ROBOT_DESCRIPTION, DIAGNOSTICS)
+
+
+def _json(obj: dict, where: str) -> bytes:
+    try:
+        return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
+    except ValueError:
+        raise InputError(where, "a number is not finite (JSON has no NaN)") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# The robot description: mrrctl's URDF with primitive visuals
+# ---------------------------------------------------------------------------------------------
+def _visual(link: ET.Element, geometry: str, size: dict, T: np.ndarray, rgba: str) -> None:
+    visual = ET.SubElement(link, "visual")
+    ET.SubElement(visual, "origin", xyz=" ".join(map(repr, T[:3, 3].tolist())),
+                  rpy=" ".join(map(repr, pin.rpy.matrixToRpy(T[:3, :3]).tolist())))
+    ET.SubElement(ET.SubElement(visual, "geometry"), geometry, {k: repr(float(v)) for k, v in size.items()})
+    ET.SubElement(ET.SubElement(visual, "material", name=f"mrrctl_{geometry}_{rgba.replace(' ', '_')}"),
+                  "color", rgba=rgba)
+
+
+def _segment(link: ET.Element, to: np.ndarray) -> None:
+    """A cylinder from the link's origin to the point ``to`` (the next joint, in the link frame)."""
+    length = float(np.linalg.norm(to))
+    if length < 1e-6:
+        return
+    z = to / length
+    x = np.cross([0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = to / 2
+    _visual(link, "cylinder", {"radius": SEGMENT_RADIUS_M, "length": length}, T, _SEGMENT_COLOUR)
+
+
+def robot_description(model: RobotModel) -> str:
+    """The URDF of shared.urdf with a primitive visual per link: a cylinder on each joint axis and
+    one from each link's origin to the next joint (the tool, for the last link)."""
+    root = ET.fromstring(urdf_string(model))
+    links = {el.get("name"): el for el in root.iter("link")}
+    children = [j.find("child").get("link") for j in root.iter("joint") if j.get("type") == "revolute"]
+    nexts = [p[:3, 3] for p in model.placements[1:]] + [model.tool_placement[:3, 3]]
+    _segment(links[BASE_LINK], model.placements[0][:3, 3])
+    for child, to in zip(children, nexts):
+        _visual(links[child], "cylinder", {"radius": JOINT_RADIUS_M, "length": 2 * JOINT_RADIUS_M}, np.eye(4),
+                _JOINT_COLOUR)
+        _segment(links[child], np.asarray(to, dtype=float))
+    ET.indent(root)
+    return '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _origin(joint: ET.Element) -> np.ndarray:
+    origin = joint.find("origin")
+    T = np.eye(4)
+    T[:3, :3] = pin.rpy.rpyToMatrix(np.array([float(x) for x in origin.get("rpy").split()]))
+    T[:3, 3] = [float(x) for x in origin.get("xyz").split()]
+    return T
+
+
+# ---------------------------------------------------------------------------------------------
+# The view of one robot
+# ---------------------------------------------------------------------------------------------
+class _Active:
+    """What the view keeps of the active deployment."""
+
+    def __init__(self, spec: DeploymentSpec):
+        model = spec.model
+        self.id = spec.id
+        self.names = list(model.joint_names)
+        self.description = robot_description(model)
+        self.pm = pinocchio_model(model)
+        self.data = self.pm.createData()
+        root = ET.fromstring(self.description)
+        # every URDF joint: (parent link, child link, Pinocchio joint id or 0 for a fixed joint, its origin)
+        self.tree = [(j.find("parent").get("link"), j.find("child").get("link"),
+                      self.pm.getJointId(j.get("name")) if j.get("type") == "revolute" else 0, _origin(j))
+                     for j in root.iter("joint")]
+        s = spec.settings
+        self.band = (psd_noise_level(s.sigma_u_min, s.rate_hz), psd_noise_level(s.sigma_u_max, s.rate_hz)) \
+            if s.controller == "robust" else (None, None)  # only the robust controller tunes kappa_C to it
+
+
+def _transform(parent: str, child: str, T, stamp: Timestamp) -> FrameTransform:
+    q = pin.Quaternion(np.ascontiguousarray(T[:3, :3])).coeffs()  # x, y, z, w
+    return FrameTransform(timestamp=stamp, parent_frame_id=parent, child_frame_id=child,
+                          translation=Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+                          rotation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+
+
+class LiveView:
+    """Bus messages of one robot -> Foxglove payloads. ``deploy`` switches the model (its
+    description, joint names, transforms and PSD band); messages of another deployment get no
+    names, transforms or band. Not thread-safe: call from one thread (or under a lock)."""
+
+    def __init__(self, rate_hz: float = VIEW_RATE_HZ):
+        if not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise InputError("live view rate_hz", f"must be a positive number, got {rate_hz!r}")
+        self.period_s = 1.0 / rate_hz
+        self.active: _Active | None = None
+        self._last: dict[str, float] = {}  # topic -> log time of its last state-rate payload
+
+    def deploy(self, spec: DeploymentSpec, t: float) -> list[Payload]:
+        self.active = _Active(spec)
+        self._last.clear()
+        return [self.description(t)]
+
+    def description(self, t: float) -> Payload:
+        """The active deployment's robot description (InputError before any deployment)."""
+        if self.active is None:
+            raise InputError("live view", "no deployment yet: no robot description")
+        return Payload(ROBOT_DESCRIPTION, _json({"data": self.active.description}, ROBOT_DESCRIPTION.topic), t)
+
+    def due(self, channel: ViewChannel, t: float) -> bool:
+        """Whether a state-rate message at ``t`` would be sent (a receiver may skip decoding it)."""
+        last = self._last.get(channel.topic)
+        return last is None or not 0.0 <= t - last < self.period_s
+
+    def _due(self, channel: ViewChannel, t: float) -> bool:
+        if not self.due(channel, t):
+            return False
+        self._last[channel.topic] = t
+        return True
+
+    def _names(self, deployment_id: str, n: int) -> list[str]:
+        a = self.active
+        return a.names if a is not None and a.id == deployment_id and len(a.names) == n else []
+
+    def state(self, msg: JointState, t: float) -> list[Payload]:
+        if not self._due(JOINT_STATES, t):
+            return []
+        names = self._names(msg.deployment_id, msg.q.size)
+        out = [Payload(JOINT_STATES, _json({"seq": msg.seq, "time": msg.time, "deployment_id": msg.deployment_id,
+                                            "status": msg.status, "name": names, "position": msg.q.tolist(),
+                                            "velocity": msg.qd.tolist()}, JOINT_STATES.topic), t)]
+        if names:
+            out.append(Payload(TRANSFORMS, self.transforms(msg.q, t).encode(), t))
+        return out
+
+    def transforms(self, q: np.ndarray, t: float) -> FrameTransforms:
+        """The links' transforms at ``q``: Pinocchio's joint placements (parent -> child) for the
+        revolute joints, the URDF origins for the fixed ones, stamped ``t``."""
+        a = self.active
+        pin.forwardKinematics(a.pm, a.data, np.asarray(q, dtype=float))
+        stamp = Timestamp.from_epoch_secs(t)
+        return FrameTransforms(transforms=[
+            _transform(parent, child, a.data.liMi[jid].homogeneous if jid else T, stamp)
+            for parent, child, jid, T in a.tree])
+
+    def command(self, msg: TorqueCommand, t: float) -> list[Payload]:
+        if not self._due(JOINT_COMMANDS, t):
+            return []
+        return [Payload(JOINT_COMMANDS, _json({"seq": msg.seq, "deployment_id": msg.deployment_id,
+                                               "name": self._names(msg.deployment_id, msg.tau.size),
+                                               "effort": msg.tau.tolist()}, JOINT_COMMANDS.topic), t)]
+
+    def diagnostics(self, msg: Diagnostics, t: float) -> list[Payload]:
+        a = self.active
+        band = a.band if a is not None and a.id == msg.deployment_id else (None, None)
+        error = (np.asarray(msg.q_d) - np.asarray(msg.q)).tolist() if msg.q and msg.q_d else []
+        return [Payload(DIAGNOSTICS, _json({
+            "time": msg.time, "deployment_id": msg.deployment_id, "mode": msg.mode, "error_norm": msg.error_norm,
+            "joint_error": error, "kappa_c": msg.kappa_c, "kappa_eff": msg.kappa_eff, "rho_norm": msg.rho_norm,
+            "one_plus_rho_norm": 1.0 + msg.rho_norm, "psd_max": msg.psd_max, "psd_band_min": band[0],
+            "psd_band_max": band[1], "loop_us_p50": msg.loop_us_p50, "loop_us_p99": msg.loop_us_p99,
+            "missed_deadlines": msg.missed_deadlines, "cycles": msg.cycles, "dropped": msg.dropped,
+            "dropped_total": sum(msg.dropped.values()), "rate_limited": msg.rate_limited, "flags": msg.flags},
+            DIAGNOSTICS.topic), t)]
+
+
+# ---------------------------------------------------------------------------------------------
+# The Foxglove layout of these channels (deploy/foxglove/mrrctl.json)
+# ---------------------------------------------------------------------------------------------
+def _plot(title: str, y_label: str, *series: tuple, by_index: bool = False) -> fl.PlotPanel:
+    """A time plot of ``series`` = (field of /diagnostics, label[, line style])."""
+    return fl.PlotPanel(title=title, config=fl.PlotConfig(y_axis_label=y_label, show_legend=True, paths=[
+        fl.PlotSeries(value=f"{DIAGNOSTICS.topic}.{name}", label=label, line_style=style[0] if style else None,
+                      array_expansion="byIndex" if by_index else None)
+        for name, label, *style in series]))
+
+
+def _column(*panels) -> fl.SplitContainer:
+    return fl.SplitContainer(direction="column", items=[fl.SplitItem(content=p) for p in panels])
+
+
+def layout() -> fl.Layout:
+    """The 3D panel (the URDF of /robot_description moved by /tf) beside plots like the paper's
+    Figs. 7-9: the tracking error norm, the joint errors, kappa_C against 1 + ||rho||, max PSD_m in
+    its band; under them the mode, loop latency and drops."""
+    three_d = fl.ThreeDeePanel(title="robot", config=fl.ThreeDeeConfig(
+        follow_tf=WORLD_LINK, layers={
+            "grid": fl.BaseRendererGridLayerSettings(),
+            "robot": fl.BaseRendererUrdfLayerSettings(source_type="topic", topic=ROBOT_DESCRIPTION.topic,
+                                                      control_mode="transforms")}))
+    figures = _column(
+        _plot("tracking error norm (Fig. 7)", "‖e‖ rad", ("error_norm", "‖e‖")),
+        _plot("joint tracking errors (Fig. 8)", "e rad", ("joint_error", "e"), by_index=True),
+        _plot("κ_C and 1 + ‖ρ‖ (Fig. 9)", "", ("kappa_c", "κ_C"), ("kappa_eff", "κ_eff"),
+              ("one_plus_rho_norm", "1 + ‖ρ‖")),
+        _plot("max PSD_m and its band (Fig. 9)", "N² m² / Hz", ("psd_max", "max PSD_m"),
+              ("psd_band_min", "band min", "dashed"), ("psd_band_max", "band max", "dashed")))
+    loop = _column(
+        fl.StateTransitionsPanel(title="mode", config=fl.StateTransitionsConfig(paths=[
+            fl.StateTransitionsSeries(value=f"{DIAGNOSTICS.topic}.mode", label="mode")])),
+        _plot("loop latency", "µs", ("loop_us_p50", "p50"), ("loop_us_p99", "p99")),
+        _plot("drops and limits", "count", ("dropped_total", "dropped"), ("missed_deadlines", "missed deadlines"),
+              ("rate_limited", "rate-limited cycles")))
+    return fl.Layout(content=fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=2, content=fl.SplitContainer(direction="column", items=[
+            fl.SplitItem(proportion=2, content=three_d), fl.SplitItem(content=loop)])),
+        fl.SplitItem(proportion=3, content=figures)]))
