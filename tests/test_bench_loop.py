@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import pytest
 
 from bench.loop import TARGETS, run
-from services.controller.host import CONTROLLER_STAGES
+from services.cycle_host import CONTROLLER_STAGES
 from services.adapters.base import PLANT_STAGES
 
 

@@ -16,7 +16,7 @@ from services.compose import Stack
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, JointState, TorqueCommand, TrajectoryRequest, encode
 from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, wait_gone
-from test_services_loop import _limits_by_dof, _offline_error
+from test_services_loop import _first_of, _limits_by_dof, _offline_error, _trajectory_start
 from waiting import Recorder, wait_for
 
 ROBOT = "colo"
@@ -72,7 +72,8 @@ def test_the_stack_has_no_controller_service(system):
 def test_tracks_the_paper_trajectory_and_publishes_on_the_usual_keys(system):
     dep = _deploy(system, "paper-5")["id"]
     httpx.post(f"{system['api']}/trajectory", json={"kind": "named", "name": "paper"}).raise_for_status()
-    t0 = _diagnostics(system, dep, "trajectory").time
+    _diagnostics(system, dep, "trajectory")
+    t0 = _trajectory_start(_first_of(system["diagnostics"], dep, "trajectory"), "paper-5")
     _diagnostics(system, dep, "trajectory", min_time=t0 + 3.0)
     errors = [d.error_norm for d in system["diagnostics"].items
               if d.deployment_id == dep and d.mode == "trajectory" and t0 + 1.0 <= d.time <= t0 + 3.0]
@@ -94,7 +95,9 @@ def test_redeploy_and_trajectory_requests_over_the_bus(system):
     first = _diagnostics(system, dep)
     assert first.dof == 4
     wait_for(lambda: system["commands"].last(lambda c: c.deployment_id == dep and c.tau.size == 4), "4-joint commands")
-    held = _diagnostics(system, dep, "hold", min_time=first.time + 0.2)
+    resumed = _diagnostics(system, dep, "trajectory")  # the named trajectory resumes on the new robot
+    system["bus"].session.put(system["keys"].trajectory, encode(TrajectoryRequest("hold")))
+    held = _diagnostics(system, dep, "hold", min_time=resumed.time + 0.2)
     goal = np.array(held.q_d) + np.array([0.1, -0.05, 0.05, 0.1])
     system["bus"].session.put(system["keys"].trajectory,
                               encode(TrajectoryRequest("move", target=goal.tolist(), duration_s=1.0)))

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from services import bus
-from services.controller import host
+from services import cycle_host as host
 from services.controller.loop import ControllerService
 from shared.assembly import load_assembly
 from shared.cycle import SETTLE_S

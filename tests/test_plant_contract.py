@@ -257,7 +257,7 @@ class FrankaRig(Rig):
     def __init__(self, bus):
         self.log: list[str] = []
         self.io = SyntheticFranka(FRANKA_GRAVITY.copy(), SyntheticState(list(Q), [0.0] * 7, [0.0] * 7, Duration(0.0)))
-        self.franka = FrankaAdapter("fr-arm", self.io, zenoh_port=bus.port, log=self.log.append)
+        self.franka = FrankaAdapter("fr-arm", self.io, control="networked", zenoh_port=bus.port, log=self.log.append)
         super().__init__(bus, self.franka.plant)
 
     def period(self) -> None:

@@ -73,11 +73,27 @@ def _diag_of(diags: Recorder, dep_id: str, mode: str | None = None, min_time: fl
                     f"diagnostics of {dep_id!r} in mode {mode!r} at t >= {min_time}")
 
 
+def _first_of(diags: Recorder, dep_id: str, mode: str) -> Diagnostics:
+    """The first diagnostics received of ``dep_id`` in ``mode``."""
+    return next(d for d in diags.items if d.deployment_id == dep_id and d.mode == mode)
+
+
 def _mean_error(diags: Recorder, dep_id: str, t_from: float, t_to: float) -> float:
     errors = [d.error_norm for d in diags.items if d.deployment_id == dep_id and d.mode == "trajectory"
               and t_from <= d.time <= t_to]
     assert len(errors) >= 5, f"only {len(errors)} diagnostics between t = {t_from} and {t_to}"
     return float(np.mean(errors))
+
+
+def _trajectory_start(diag: Diagnostics, assembly: str) -> float:
+    """The plant time at which the named trajectory began: ``diag``'s time less the trajectory time
+    whose q_d it reports (diagnostics come at a wall-clock rate, so a lockstep plant that runs several
+    times real time has advanced by up to a few tenths of a second between two of them)."""
+    model = _model(assembly)
+    trajectory = named_trajectory("paper", model, rest_configuration(model.limits), scenario_trajectories())
+    taus = np.arange(0.0, 2.0, 1e-3)
+    gaps = np.linalg.norm(trajectory.sample_many(taus).q - np.asarray(diag.q_d), axis=-1)
+    return diag.time - float(taus[int(np.argmin(gaps))])
 
 
 def _offline_error(assembly: str, t_from: float, t_to: float) -> float:
@@ -123,7 +139,8 @@ def test_lockstep_tracking_then_redeploy_to_fewer_joints(stack, session):
     _check_commands_echo_states(states, commands, "dep-5", 6)
 
     session.put(keys.trajectory, encode(TrajectoryRequest("named", name="paper")))
-    t0 = _diag_of(diags, "dep-5", "trajectory").time  # within one diagnostics period of the start
+    _diag_of(diags, "dep-5", "trajectory")
+    t0 = _trajectory_start(_first_of(diags, "dep-5", "trajectory"), "paper-5")
     _diag_of(diags, "dep-5", "trajectory", min_time=t0 + 3.0)
     service = _mean_error(diags, "dep-5", t0 + 1.0, t0 + 3.0)
     offline = _offline_error("paper-5", 1.0, 3.0)

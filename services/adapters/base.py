@@ -9,7 +9,7 @@ with increasing seq, the deployment echo and the status, the TorqueCommand, Depl
 ResumeRequest subscriptions, refusal counts, and the ``alive("plant")`` liveliness token. A robot
 adapter adds only its robot's I/O and an ``accept(spec)`` hook for the deployments it can run.
 Co-located (``networked=False``), the controller runs in the plant's process
-(services.controller.host.CycleHost): commands come in through ``offer`` and deployments through
+(services.cycle_host.CycleHost): commands come in through ``offer`` and deployments through
 ``prepare`` (off the loop) and ``install`` (on the robot's loop thread), and the bus's command and
 deployment keys are not subscribed to.
 With MRRCTL_STAGES=1 the adapter times its stages (services/stages.py; PLANT_STAGES).

@@ -15,7 +15,7 @@ A robot error (any franka exception) stops the adapter: reported, the robot stop
 
 By default the controller runs in this process (``--control co-located``: 1 kHz leaves no room for a
 network hop): each state read is answered in-process by the controller's own cycle and message
-handling (services.controller.host.CycleHost) and its command written in the same period; state,
+handling (services.cycle_host.CycleHost) and its command written in the same period; state,
 command and diagnostics are still published, and deployments, trajectories and streamed references
 still come over the bus. ``--control networked`` takes the commands of a controller service instead.
 
@@ -32,7 +32,7 @@ import numpy as np
 import pylibfranka
 
 from services.bus import end_process, service_main, stop_on_signals
-from services.controller.host import CycleHost
+from services.cycle_host import CycleHost
 from shared.deployment import DeploymentSpec
 from shared.assembly import load_assembly
 from shared.errors import InputError

@@ -18,7 +18,7 @@ from .auth import TOKEN_ENV, check_binding, load_tokens, token_file
 from .bus_link import BusLink
 from .deployer import Deployer
 from .store import Store
-from .topology import TopologyFollower, install
+from .topology import TopologyFollower
 
 DB_ENV = "MRRCTL_DB"
 
@@ -55,8 +55,7 @@ def serve(args: argparse.Namespace) -> int:
     link = BusLink(args.robot, args.zenoh)
     try:
         deployer = Deployer(store, link, args.max_joints)
-        app = create_app(deployer, tokens)
-        install(app, TopologyFollower(deployer, args.topology_policy))
+        app = create_app(deployer, tokens, TopologyFollower(deployer, args.topology_policy))
         uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port, log_level="info")).run()
     except KeyboardInterrupt:  # uvicorn re-raises the SIGINT it shut down on
         pass

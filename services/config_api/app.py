@@ -24,16 +24,12 @@ from shared.library_loader import load_library
 from .auth import Tokens, requester
 from .deployer import Deployer, check_library, shipped_library_names
 from .limits import MAX_BODY_BYTES, BodyLimit
-from .schemas import (AssemblyCreated, AssemblyIn, AssemblyOut, DeploymentList, DeploymentOut, DeploymentState,
-                      ErrorAnswer, Health, LibraryInfo, ModuleInfo, TrajectoryAccepted, TrajectoryIn, UncertaintyIn,
-                      UncertaintyOut)
+from .schemas import (CHANGES, INVALID, NOT_FOUND, AssemblyCreated, AssemblyIn, AssemblyOut, DeploymentList,
+                      DeploymentOut, DeploymentState, ErrorAnswer, Health, LibraryInfo, ModuleInfo, TrajectoryAccepted,
+                      TrajectoryIn, UncertaintyIn, UncertaintyOut)
 from .store import DeploymentRow
+from .topology import TopologyFollower, router as topology
 
-INVALID = {422: {"model": ErrorAnswer, "description": "the field at fault and what is wrong with it"}}
-NOT_FOUND = {404: {"model": ErrorAnswer, "description": "no such record"}}
-CHANGES = {400: {"model": ErrorAnswer, "description": "the body is not JSON (or not UTF-8)"},
-           401: {"model": ErrorAnswer, "description": "no valid bearer token"},
-           413: {"model": ErrorAnswer, "description": f"request body larger than {MAX_BODY_BYTES} bytes"}}
 Requester = Annotated[str, Depends(requester)]
 LibraryName = Annotated[str, Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")]
 
@@ -207,13 +203,17 @@ async def _schema_error(request: Request, exc: RequestValidationError) -> JSONRe
                         status.HTTP_422_UNPROCESSABLE_CONTENT)
 
 
-def create_app(deployer: Deployer, tokens: Tokens, max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
+def create_app(deployer: Deployer, tokens: Tokens, topology_follower: TopologyFollower | None = None,
+               max_body_bytes: int = MAX_BODY_BYTES) -> FastAPI:
+    """The app; ``topology_follower`` follows the plant's topology from the app's start (None: the
+    routes only, for the OpenAPI document)."""
     app = FastAPI(title="mrrctl config_api", version="1",
                   description="Deploy assemblies of modular robots and steer their motion. Changes (POST, PUT, "
                               "DELETE) need 'Authorization: Bearer <token>' when the server has a token.")
     app.state.deployer = deployer
     app.state.tokens = tokens
-    for router in (assemblies, deployments, libraries, motion, service):
+    app.state.topology = topology_follower
+    for router in (assemblies, deployments, libraries, motion, service, topology):
         app.include_router(router)
     app.add_exception_handler(InputError, _input_error)
     app.add_exception_handler(RequestValidationError, _schema_error)

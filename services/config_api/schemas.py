@@ -7,6 +7,8 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from shared.ranges import TRAJECTORY_RANGES
 
+from .limits import MAX_BODY_BYTES
+
 STRICT = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 INT64 = 2 ** 63
 
@@ -34,6 +36,13 @@ class ErrorDetail(BaseModel):
 
 class ErrorAnswer(BaseModel):
     detail: ErrorDetail
+
+
+INVALID = {422: {"model": ErrorAnswer, "description": "the field at fault and what is wrong with it"}}
+NOT_FOUND = {404: {"model": ErrorAnswer, "description": "no such record"}}
+CHANGES = {400: {"model": ErrorAnswer, "description": "the body is not JSON (or not UTF-8)"},
+           401: {"model": ErrorAnswer, "description": "no valid bearer token"},
+           413: {"model": ErrorAnswer, "description": f"request body larger than {MAX_BODY_BYTES} bytes"}}
 
 
 class AssemblyIn(BaseModel):

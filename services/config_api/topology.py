@@ -30,7 +30,7 @@ from shared.topology import DEFAULT_POLICY, POLICIES, chain_of, check_policy, re
 
 from .auth import requester
 from .deployer import Deployer, check_library
-from .schemas import STRICT, AssemblyCreated, AssemblyIn, ErrorAnswer
+from .schemas import CHANGES, INVALID, STRICT, AssemblyCreated, AssemblyIn, ErrorAnswer
 from .store import TopologyRow
 
 MAX_FUTURE_S = 60.0  # a detection time further ahead of this clock is refused (it would mask every later one)
@@ -220,14 +220,17 @@ def get_follower(request: Request) -> TopologyFollower:
 
 @contextlib.asynccontextmanager
 async def lifespan(app: FastAPI):
-    app.state.topology.start()
+    follower = app.state.topology
+    if follower is None:
+        yield
+        return
+    follower.start()
     try:
         yield
     finally:
-        app.state.topology.close()
+        follower.close()
 
 
-INVALID = {422: {"model": ErrorAnswer, "description": "the field at fault and what is wrong with it"}}
 router = APIRouter(tags=["topology"], responses=INVALID, lifespan=lifespan)
 Requester = Annotated[str, Depends(requester)]
 
@@ -238,7 +241,7 @@ def get_topology(follower: TopologyFollower = Depends(get_follower)) -> Any:
     return follower.state()
 
 
-@router.put("/topology/policy", response_model=TopologyState)
+@router.put("/topology/policy", response_model=TopologyState, responses=CHANGES)
 def put_policy(body: PolicyIn, requested_by: Requester, follower: TopologyFollower = Depends(get_follower)) -> Any:
     """What a newly reported topology does from now on: auto (deploy it), confirm (wait for accept), off."""
     follower.set_policy(body.policy, requested_by)
@@ -246,14 +249,8 @@ def put_policy(body: PolicyIn, requested_by: Requester, follower: TopologyFollow
 
 
 @router.post("/topology/{seq}/accept", status_code=status.HTTP_202_ACCEPTED, response_model=AssemblyCreated,
-             responses={404: {"model": ErrorAnswer, "description": "no pending topology of this seq"}})
+             responses={**CHANGES, 404: {"model": ErrorAnswer, "description": "no pending topology of this seq"}})
 async def accept_topology(seq: Annotated[int, Path(ge=0, le=2 ** 63 - 1)], requested_by: Requester,
                           follower: TopologyFollower = Depends(get_follower)) -> Any:
     """Deploy the pending topology ``seq`` as a POSTed assembly of its chain; 422 if the deployer refuses it."""
     return await follower.accept(seq, requested_by)
-
-
-def install(app: FastAPI, follower: TopologyFollower) -> None:
-    """The topology endpoints on ``app``, following from its start."""
-    app.state.topology = follower
-    app.include_router(router)

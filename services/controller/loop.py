@@ -1,6 +1,6 @@
 """The controller service: ``shared.cycle.ControlCycle`` on the bus (JointState in, TorqueCommand out).
 
-What the controller decides is the cycle's, and how its messages are handled is ``host.CycleHost``'s
+What the controller decides is the cycle's, and how its messages are handled is ``services.cycle_host.CycleHost``'s
 (shared with a co-located plant); this shell only receives the states: the cycle thread answers the
 states waiting in a ring, newest valid first, and hands the decoded states to the host.
 """
@@ -12,13 +12,12 @@ import time
 import zenoh
 
 from services import bus, stages
+from services.cycle_host import CycleHost
 from services.runtime import tune_for_latency
 from shared.cycle import CLOCKS
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import JointState, decode
-
-from .host import CycleHost
 
 STATE_QUEUE = 64  # states kept for the cycle thread (a flood of invalid ones must not push out the valid one)
 

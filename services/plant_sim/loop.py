@@ -23,7 +23,7 @@ shipped robots at 1 kHz: a stable brake) until a fresh deployment or a ResumeReq
 The chain the plant runs is its topology (services/adapters/topology.py), published with the first
 state of every robot whose modules differ; ``mrrctl plant reconfigure`` swaps it live (reconfigure.py).
 
-``--control co-located``: the controller runs in this process (services.controller.host.CycleHost,
+``--control co-located``: the controller runs in this process (services.cycle_host.CycleHost,
 the controller service's own message handling): each state published is answered in-process, its
 command published and offered to the gate at once, with no hop; deployments, trajectories, streamed
 references and diagnostics travel on the usual keys. In lockstep the plant then steps as soon as the
@@ -41,7 +41,7 @@ from pathlib import Path
 from services.adapters.base import Accepted, PlantAdapter
 from services.adapters.topology import TopologyPublisher
 from services.bus import end_process, stop_on_signals
-from services.controller.host import CycleHost
+from services.cycle_host import CycleHost
 from services.plant_sim.reconfigure import Reconfigurer
 from services.runtime import tune_for_latency
 from shared.assembly import load_assembly
