@@ -21,7 +21,7 @@ from shared.keys import robot_keys
 from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode
 from shared.model import build_model
 from stacks import ROOT, STALL_TOLERANT, scenario_deployment, service_processes
-from waiting import Collector, Recorder, wait_for
+from waiting import Collector, Recorder, wait_for, wait_http
 
 RATE_HZ = 500.0  # the paper's rate (and the default)
 PERIOD_S = 1.0 / RATE_HZ
@@ -178,6 +178,7 @@ def test_config_api_killed_control_continues(stack, tmp_path):
     diags = Recorder(stack.session, keys.diagnostics, Diagnostics)
     for service in ("plant", "controller", "config_api"):
         assert bus.wait_alive(stack.session, keys.alive(service), 40.0), f"{service} never came alive"
+    wait_http(f"http://127.0.0.1:{api_port}/health", "config_api listening")
     # stall-tolerant watchdogs: what is shown is that control goes on, not how a machine stall ends
     tolerant = scenario_deployment("x", ASSEMBLY, {"rate_hz": RATE_HZ}, {"rate_hz": RATE_HZ})
     body = {**json.loads((ROOT / "deploy" / "assemblies" / f"{ASSEMBLY}.json").read_text()),

@@ -5,6 +5,7 @@ import threading
 import time
 from typing import Callable
 
+import httpx
 import zenoh
 
 from shared.errors import InputError
@@ -24,6 +25,17 @@ def wait_for(condition: Callable[[], object], what: str = "the condition", timeo
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
         time.sleep(poll_s)
+
+
+def wait_http(url: str, what: str = "the HTTP server", timeout_s: float = TIMEOUT_S) -> None:
+    """Until GET ``url`` answers (a server's liveliness on the bus comes before it listens)."""
+    def answers() -> bool:
+        try:
+            return httpx.get(url, timeout=1.0).is_success
+        except httpx.HTTPError:
+            return False
+    wait_for(answers, what, timeout_s)
+
 
 
 class Collector:
