@@ -97,7 +97,7 @@ class _SigmoidMismatch:
         r, m = np.zeros((n, 3)), np.zeros((n, 3))
         r[joints] = np.maximum(_up(params.box.hi - params.nominal), _up(params.nominal - params.box.lo))
         m[joints] = np.maximum(np.abs(params.box.lo), np.abs(params.box.hi))
-        self._p1, self._p2, self._p3 = p0[:, 0], p0[:, 1], p0[:, 2]
+        self.p1, self._p2, self._p3 = p0[:, 0], p0[:, 1], p0[:, 2]
         self._s0 = expit(self._p2 * self._p3)
         slack = 1.0 + 16.0 * _EPS  # the few roundings of the coefficients below
         lever = (r[:, 0] + np.abs(p0[:, 0])) * slack
@@ -108,12 +108,13 @@ class _SigmoidMismatch:
         self.error0 = _up(2 * p1 * (_EPS * (7 + p2 * p3) + _TINY))
         self.error1 = _up(2 * _EPS * p1 * p2)
 
-    def nominal(self, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(S_0, f_0 = p10 S_0) at velocity ``qd``."""
+    def nominal(self, qd: np.ndarray, out: np.ndarray, scratch: np.ndarray) -> None:
+        """S_0 at velocity ``qd``, into ``out`` (ExactHull's product makes f_0 = p10 S_0 of it)."""
         # eq. 6: f0(qd) of n0 for the sigmoid joints
-        s = expit(self._p2 * (qd + self._p3))
-        s -= self._s0
-        return s, self._p1 * s
+        np.add(qd, self._p3, out=scratch)
+        scratch *= self._p2
+        expit(scratch, out=out)
+        out -= self._s0
 
 
 class _VelocityNoise:
@@ -182,38 +183,43 @@ class ExactHull(_Bound):
         reversal = noise.reversal[self._viscous]
         rad = np.concatenate(rad + [reversal[reversal > 0], self._regressor_radius(model, box)])
         k = rad.size
+        const_col = box.lo.size
         offset = np.concatenate([offset, np.zeros(k - offset.size)])
         nominal = np.concatenate([nominal, np.zeros(k - nominal.size)])
-        # One product [W, |W|]·[[offset, offset, p_0], [-v, v, 0]] gives (lower, upper, W p_0) in 2K-term
+        if sigmoid is not None:  # the S_0 column's nominal p10: the product gives f_0 = p10 S_0 in tau_0
+            nominal[const_col + 2 * n:const_col + 3 * n] = sigmoid.p1
+        # One product [W, |W|]·[[-offset, offset, p_0], [v, v, 0]] gives (-lower, upper, W p_0) in 2K-term
         # sums with error <= g|W|·(|offset| + v) (|p_0| for the nominal torque, which w_ID is relative
         # to), g = gamma_2K: v = rad + 3g(|offset| + rad + |p_0|) covers it.
         g = 3.0 * _gamma(2 * k)
         v = _up(rad + _up(g * _up(_up(np.abs(offset) + rad) + np.abs(nominal))))
         zero = np.zeros(k)
-        self._combine = np.column_stack([np.concatenate([offset, -v]), np.concatenate([offset, v]),
-                                         np.concatenate([nominal, zero])])
+        self._combine = np.asfortranarray(np.column_stack([  # (column-major: OpenBLAS's faster layout here)
+            np.concatenate([-offset, v]), np.concatenate([offset, v]), np.concatenate([nominal, zero])]))
         self._WW = np.zeros((n, 2 * k))  # [W, |W|]
         self._W, self._absW = self._WW[:, :k], self._WW[:, k:]
-        self._out = np.empty((n, 3))  # (lower, upper, W p_0) per joint
-        self._abs = np.empty((n, 2))
-        rows = np.arange(n)
-        const_col = box.lo.size
-        self._W[rows, const_col + rows] = 1.0
-        self._k_inertial = 10 * n
+        self._abs = np.empty((n, k))  # |W| goes through this: numpy copies an output interleaved with its input
+        self._Y = self._WW[:, :10 * n]  # Pinocchio's regressor of the standard inertial parameters
+        self._out = np.empty((n, 3))  # (-lower, upper, W p_0) per joint
+        self._neg_lower, self._upper, self._tau0 = self._out[:, 0], self._out[:, 1], self._out[:, 2]
+        self._scratch = np.empty(n)
+        flat, stride = self._WW.reshape(-1), 2 * k + 1  # W[i, c + i] = flat[c + i * stride]
+        diagonal = lambda c: flat[c::stride][:n]  # noqa: E731 (a view: the entries of column c + i, row i)
+        diagonal(const_col)[:] = 1.0
         cols = 2 * k  # flat indices into _WW
         nv = self._viscous.size
-        self._armature_cols = rows * cols + 10 * n + rows
+        self._armature = diagonal(10 * n)
         self._viscous_cols = self._viscous * cols + 11 * n + np.arange(nv)
         self._coulomb_cols = self._viscous_cols + nv
         col = const_col + n
-        self._sigmoid_cols = rows * cols + col + rows
-        self._s0_cols = self._sigmoid_cols + n
-        col += 2 * n if self._sigmoid is not None else 0
+        if sigmoid is not None:
+            self._sigmoid_qd, self._sigmoid_s0 = diagonal(col), diagonal(col + n)
+            col += 2 * n
         self._reversing = np.flatnonzero(reversal > 0)  # index into the viscous-Coulomb joints
         self._reversal_cols = self._viscous[self._reversing] * cols + col + np.arange(self._reversing.size)
         self._reversal_delta = noise.delta[self._viscous[self._reversing]]
         col += self._reversing.size
-        self._regressor_cols = rows * cols + col + rows
+        self._regressor = diagonal(col)
 
     def _regressor_radius(self, model: RobotModel, box: Interval) -> np.ndarray:
         """(n,) radii of the regressor's rounding column: with S(qd, y) in the column, row i of w_ID
@@ -223,7 +229,7 @@ class ExactHull(_Bound):
         mag = np.maximum(np.abs(box.lo[:10 * n]), np.abs(box.hi[:10 * n])).reshape(n, 10).sum(axis=1)
         translation = np.linalg.norm(model.placements[:, :3, 3], axis=1)
         self._reach = float(_up(np.sum(translation) * (1.0 + 4.0 * n * _EPS)))  # L >= every lever arm
-        self._lever, self._n = float(_up(1.0 + self._reach)), float(n)
+        self._lever, self._sqrt_n, self._3n = float(_up(1.0 + self._reach)), math.sqrt(n), 3.0 * n
         self._gravity = float(_up(np.linalg.norm(model.gravity) * (1.0 + 4.0 * _EPS)))
         self._regressor_gamma = 8.0 * math.sqrt(6.0) * _gamma(16 * (2 * n + 4)) * (1.0 + self._reach)
         suffix = np.cumsum(mag[::-1])[::-1] * (1.0 + 2.0 * n * _EPS)  # each sum within gamma_n, rounded up
@@ -233,8 +239,9 @@ class ExactHull(_Bound):
         """S(qd, y) >= the 2-norm of every body-regressor column: g + (1 + L)(A + 3 Omega^2) with
         Omega >= sum |qd_k| >= |omega_j|, A >= sum |y_k| and L the summed joint offsets (every lever
         arm), so |alpha_j| <= A + Omega^2, |v_j| <= Omega L, |a_j - g| <= L (A + 3 Omega^2)."""
-        # (sum |qd|)^2 <= n |qd|^2, sum |y| <= sqrt(n |y|^2); 1 + 16 eps covers these few roundings
-        return (self._gravity + self._lever * (math.sqrt(self._n * float(y @ y)) + 3.0 * self._n * float(qd @ qd))) \
+        # (sum |qd|)^2 <= n |qd|^2, sum |y| <= sqrt(n) |y|; 1 + 16 eps covers these few roundings (hypot: 1 ulp)
+        speed = math.hypot(*qd.tolist())
+        return (self._gravity + self._lever * (self._sqrt_n * math.hypot(*y.tolist()) + self._3n * speed * speed)) \
             * _SLACK
 
     def regressor_error(self, qd: np.ndarray, y: np.ndarray) -> float:
@@ -248,41 +255,40 @@ class ExactHull(_Bound):
         is checked against an 80-bit recomputation in the tests."""
         return self._regressor_gamma * self.regressor_scale(qd, y)
 
-    def _fill(self, q, qd, y):
-        """[W, |W|] at the state."""
+    def _fill(self, q, qd, y) -> np.ndarray:
+        """[W, |W|] at the state, and its product (-lower, upper, tau_0) per joint."""
         WW = self._WW
-        WW[:, :self._k_inertial] = pin.computeJointTorqueRegressor(self._pm, self._data, q, qd, y)
-        WW.flat[self._armature_cols] = y
+        self._Y[...] = pin.computeJointTorqueRegressor(self._pm, self._data, q, qd, y)
+        self._armature[:] = y
         if self._viscous.size:
             v = qd[self._viscous]
             WW.flat[self._viscous_cols] = v
             WW.flat[self._coulomb_cols] = np.sign(v)
             if self._reversing.size:
                 WW.flat[self._reversal_cols] = np.abs(v[self._reversing]) <= self._reversal_delta
-        f0 = None
         if self._sigmoid is not None:
-            WW.flat[self._sigmoid_cols] = qd
-            s0, f0 = self._sigmoid.nominal(qd)
-            WW.flat[self._s0_cols] = s0
-        WW.flat[self._regressor_cols] = self.regressor_scale(qd, y)
-        np.abs(self._W, out=self._absW)
-        return np.dot(WW, self._combine, out=self._out), f0
+            self._sigmoid_qd[:] = qd
+            self._sigmoid.nominal(qd, self._sigmoid_s0, self._scratch)
+        self._regressor[:] = self.regressor_scale(qd, y)
+        self._absW[...] = np.abs(self._W, out=self._abs)
+        return np.dot(WW, self._combine, out=self._out)
 
     def phi(self, q, qd, y) -> tuple[np.ndarray, np.ndarray]:
         """eq. 12 as an exact hull: W·(p_mid - p_0) ± |W|·p_rad over the linear parameters p
         (the sigmoid friction by its linear bound)."""
         q, qd, y = self._state(q, qd, y)
-        return self._finite(self._fill(q, qd, y)[0][:, :2].T.copy())
+        out = self._fill(q, qd, y)
+        return self._finite(np.array([-out[:, 0], out[:, 1]]))
 
     def nominal_and_rho(self, q, qd, y) -> tuple[np.ndarray, np.ndarray]:
-        """(tau_0, rho) for float arrays of the right shape (the controller's hot path): tau_0 =
-        M0(q) y + c0 + g0 + f(qd; p_0), the model's own friction (Coulomb's sign(qd) included; the
-        controller adds its smoothing correction), and rho of eq. 11 relative to the computed tau_0."""
-        out, f0 = self._fill(q, qd, y)
-        a = np.abs(out[:, :2], out=self._abs)
-        if not math.isfinite(a.sum() + out[:, 2].sum()):
-            raise InputError("bounds state", "q, qd and y must be finite")
-        return (out[:, 2] if f0 is None else out[:, 2] + f0), np.maximum(a[:, 0], a[:, 1])
+        """(tau_0, rho) for finite float arrays of the right shape (the controller's hot path; a
+        non-finite state gives a non-finite result, which its caller checks): tau_0 = M0(q) y + c0 +
+        g0 + f(qd; p_0), the model's own friction (Coulomb's sign(qd) included; the controller adds its
+        smoothing correction), and rho of eq. 11 relative to the computed tau_0. tau_0 is a view that
+        the next call overwrites."""
+        self._fill(q, qd, y)
+        # eq. 11: max(|lower|, |upper|) = max(-lower, upper), as lower <= w <= upper for every w
+        return self._tau0, np.maximum(self._neg_lower, self._upper)
 
 
 class IANEA(_Bound):

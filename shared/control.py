@@ -400,7 +400,8 @@ class Controller:
     """The inverse-dynamics PID law (eqs. 6, 7) with anti-windup, saturation, the torque-rate limit
     (each command within ``limits.torque_rate`` x period of the previous one) and a safe fallback.
     Subclasses add their robust term through ``_robust``; the tuner sees the robust torque that is
-    actually applied. Per-cycle arrays are preallocated."""
+    actually applied. Per-cycle arrays are preallocated, and the cycle's linear algebra is two small
+    matrix products over one workspace (a handful of numpy calls: their overhead is the cost at n = 7)."""
 
     robust_term = False  # whether _robust adds a term (the cuts of saturation and rate are taken off it)
 
@@ -411,25 +412,36 @@ class Controller:
         self._pm = pinocchio_model(model)
         self._data = self._pm.createData()
         self._friction = deployment.friction
-        self._dt = 1.0 / settings.rate_hz
+        dt = self._dt = 1.0 / settings.rate_hz
         self._kd = float(gains.kd[0])
-        self._pid = np.array([gains.ki[0], gains.kp[0], gains.kd[0]])  # weights of xi = (int e, e, de)
+        ki, kp, kd = (float(k[0]) for k in (gains.ki, gains.kp, gains.kd))
         # (p31, p32, p33) of the per-joint P_unit; PD: (0, p21, p22) so that xi keeps int e = 0
         self._p3 = gains.p_unit[-1] if gains.integral else np.concatenate([[0.0], gains.p_unit[-1]])
         self._integral_on = gains.integral
         self._limit = gains.integral_limit
         self._limit_neg = -gains.integral_limit
         self._tau_max = model.limits.torque.astype(float)
+        self._tau_min = -self._tau_max
         self.max_step = model.limits.torque_rate * self._dt  # (n,) N m per command; inf: no rate limit
-        self._rate_limited = bool(np.isfinite(self.max_step).any())
-        self._step_neg = -self.max_step
+        self._reach = np.array([-self.max_step, self.max_step])
+        self._window = np.empty((2, n))  # (lower, upper) of the next command
+        self._lower, self._upper = self._window
         self._applied = np.zeros(n)  # the last command (the rate limit's start)
-        self._lo, self._hi = np.empty(n), np.empty(n)
         self._bound_method = settings.bound_method if deployment.bound is not None else ""
-        self._inputs = np.empty((5, n))  # q, qd, q_d, qd_d, qdd_d
-        self._xi = np.zeros((3, n))  # (int e candidate, e, de), eq. 15
-        self._y, self._z, self._tmp = np.empty(n), np.empty(n), np.empty(n)
-        self._integral = np.zeros(n)
+        # the workspace: rows (int e candidate, e, de, qdd_d | q, qd, q_d, qd_d, int e so far)
+        work = self._work = np.zeros((9, n))
+        self._xi, self._terms, self._measured = work[0:3], work[0:4], work[3:9]
+        self._inputs = work[3:8].reshape(-1)  # qdd_d, q, qd, q_d, qd_d  # xi = (int e, e, de), eq. 15
+        self._ie, self._e, _, self._qdd_d, self._q, self._qd, self._q_d, self._qd_d, self._integral = work
+        # eq. 15 over the rows (qdd_d, q, qd, q_d, qd_d, int e so far): e, de, and int e by the rectangle rule
+        self._affine = np.array([[0.0, -dt, 0.0, dt, 0.0, 1.0] if gains.integral else [0.0] * 6,
+                                 [0.0, -1.0, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0, 1.0, 0.0]])
+        # eq. 7 (y = qdd_d + K_D de + K_P e + K_I int e) and eq. 16 before the weights m_i (P_unit[-1] . xi)
+        # over the rows (int e, e, de, qdd_d)
+        self._linear = np.array([[ki, kp, kd, 1.0], [*self._p3, 0.0]])
+        self._yz = np.empty((2, n))
+        self._y, self._z_unit = self._yz
+        self._keep = np.empty(n, dtype=bool)
         self._last_q, self._has_last_q = np.zeros(n), False
         self.reset()
 
@@ -444,27 +456,32 @@ class Controller:
         return self._applied.copy()
 
     def start_from(self, tau) -> None:
-        """The rate limit starts from ``tau`` (the command the plant applies now: bumpless switch)."""
-        self._applied[:] = tau
+        """The rate limit starts from ``tau`` (the command the plant applies now: bumpless switch),
+        within the torque limits."""
+        np.clip(tau, self._tau_min, self._tau_max, out=self._applied)
 
-    def _rate_limit(self, tau: np.ndarray, flags: list) -> np.ndarray | None:
-        """(in place) ``tau`` within max_step of the last command, then within the torque limits
-        (which win); the cut per joint (N m) is returned in a scratch array (None: no rate limit)."""
+    def _command(self, wanted: np.ndarray, flags: list) -> tuple[np.ndarray | None, bool]:
+        """(command, whether it differs from ``wanted``): ``wanted`` within the torque limits, then
+        within max_step of the last command (which is within the limits: so is every point between
+        them); (None, True) if ``wanted`` is not finite."""
         # eq. 4: the input u a plant really applies, bounded in value and in rate
-        change, cut = self._lo, self._hi
-        if not self._rate_limited or (np.abs(np.subtract(tau, self._applied, out=change), out=cut)
-                                      <= self.max_step).all():
-            self._applied[:] = tau
-            return None
-        np.maximum(change, self._step_neg, out=cut)
-        np.minimum(cut, self.max_step, out=cut)
-        np.subtract(change, cut, out=cut)  # the cut: the change beyond +-max_step
-        flags.append("rate_limited")
-        tau -= cut
-        np.minimum(tau, self._tau_max, out=tau)
-        np.maximum(tau, -self._tau_max, out=tau)
+        np.add(self._reach, self._applied, out=self._window)  # (lower, upper)
+        held = np.minimum(wanted, self._tau_max)  # what saturation alone would command
+        np.maximum(held, self._tau_min, out=held)
+        tau = np.maximum(held, self._lower)
+        np.minimum(tau, self._upper, out=tau)
+        commanded, asked = tau.tolist(), wanted.tolist()
+        cut = commanded != asked  # (NaN differs from itself)
+        if cut:
+            if not math.isfinite(sum(asked)):
+                return None, True
+            held = held.tolist()
+            if held != asked:
+                flags.append("saturated")
+            if commanded != held:
+                flags.append("rate_limited")
         self._applied[:] = tau
-        return cut
+        return tau, cut
 
     @property
     def integral(self) -> np.ndarray:
@@ -478,61 +495,45 @@ class Controller:
 
     def step(self, q, qd, ref: Reference) -> StepResult:
         """One control cycle: torque for the measured (q, qd) and the reference."""
-        x, n = self._inputs, self.n
+        n = self.n
         try:
             if len(ref) != 3 or not len(q) == len(qd) == len(ref[0]) == len(ref[1]) == len(ref[2]) == n:
                 raise ValueError
-            x[0], x[1], x[2], x[3], x[4] = q, qd, ref[0], ref[1], ref[2]
+            self._q[:], self._qd[:], self._q_d[:], self._qd_d[:], self._qdd_d[:] = q, qd, ref[0], ref[1], ref[2]
         except (ValueError, TypeError):
             raise InputError("controller.step", f"q, qd and the reference q, qd, qdd must be {n} numbers "
                                                 "each") from None
-        if not math.isfinite(x.sum()):  # a non-finite input (or one so large that the sum overflows)
-            return self._safe(x)
+        if not math.isfinite(sum(self._inputs.tolist())):  # non-finite input (or so large that the sum overflows)
+            return self._safe()
         flags = []
-        q, qd, xi, y, tmp = x[0], x[1], self._xi, self._y, self._tmp
+        q, qd, xi, y, ie = self._q, self._qd, self._xi, self._y, self._ie
         # eq. 15: xi = (int e, e, de), e = q_d - q; int e by the rectangle rule, clamped (anti-windup)
-        np.subtract(x[2:4], x[0:2], out=xi[1:3])
+        np.dot(self._affine, self._measured, out=xi)
         if self._integral_on:
-            np.multiply(xi[1], self._dt, out=xi[0])
-            xi[0] += self._integral
-            np.minimum(xi[0], self._limit, out=xi[0])
-            np.maximum(xi[0], self._limit_neg, out=xi[0])
+            np.minimum(ie, self._limit, out=ie)
+            np.maximum(ie, self._limit_neg, out=ie)
         # eq. 7: y = qdd_d + K_D de + K_P e + K_I int e
-        np.dot(self._pid, xi, out=y)
-        y += x[4]
+        np.dot(self._linear, self._terms, out=self._yz)
         try:
             # eq. 6: M0(q) y + c0 + g0 (armature included) + f0(qd), and the robust term
-            tau, rho = self._nominal(q, qd, y)
+            tau0, rho = self._nominal(q, qd, y)
             u_r, kappa_c, kappa_eff, rho_norm, xi_bound = self._robust(q, xi, rho, flags)
         except InputError:  # the bound refuses a non-finite y (finite but absurdly large input)
-            return self._safe(x)
-        tau += u_r
-        np.abs(tau, out=tmp)
-        tmp -= self._tau_max
-        held = None  # joints whose command was cut: no integration there (anti-windup)
-        if not tmp.max() <= 0.0:  # saturated, or not finite
-            if not np.isfinite(tau).all():
-                return self._safe(x)
-            np.minimum(tau, self._tau_max, out=tau)
-            np.maximum(tau, -self._tau_max, out=tau)
-            flags.append("saturated")
-            held = tmp > 0.0
-            if self.robust_term:  # what saturation cut is not applied
-                u_r -= tmp.clip(0.0, None, out=tmp) * np.sign(tau)
-        cut = self._rate_limit(tau, flags)
-        if flags and flags[-1] == "rate_limited":
-            if self.robust_term:
-                u_r -= cut
-            held = cut != 0.0 if held is None else held | (cut != 0.0)
-        if held is None:
-            self._integral[:] = xi[0]
-        else:
-            np.copyto(self._integral, xi[0], where=~held)
+            return self._safe()
+        wanted = np.add(tau0, u_r)
+        tau, cut = self._command(wanted, flags)
+        if tau is None:  # not finite
+            return self._safe()
+        if not cut:
+            self._integral[:] = ie
+        else:  # joints whose command was cut: no integration there (anti-windup)
+            if self.robust_term:  # what saturation and the rate limit cut is not applied
+                u_r = np.subtract(tau, tau0)
+            np.copyto(self._integral, ie, where=np.equal(tau, wanted, out=self._keep))
         self._last_q[:] = q
         self._has_last_q = True
-        psd = self._after(u_r, rho_norm, x[3], flags)
-        e = xi[1]
-        return StepResult(tau, u_r, Diagnostics(kappa_c, kappa_eff, rho_norm, psd, math.sqrt(e @ e),
+        psd = self._after(u_r, rho_norm, self._qd_d, flags)
+        return StepResult(tau, u_r, Diagnostics(kappa_c, kappa_eff, rho_norm, psd, math.hypot(*self._e.tolist()),
                                                 self._bound_method, tuple(flags), xi_bound))
 
     def _nominal(self, q, qd, y):
@@ -548,11 +549,11 @@ class Controller:
         """End-of-cycle bookkeeping (the tuner); returns the last PSD value."""
         return None
 
-    def _safe(self, x: np.ndarray) -> StepResult:
+    def _safe(self) -> StepResult:
         """Finite in-limit command for non-finite input: nominal gravity at the current q if it is
         finite (else the last valid q; zero torque before any), damped by K_D M0_ii qd if qd is
         finite. No state is updated."""
-        q, qd = x[0], x[1]
+        q, qd = self._q, self._qd
         q_safe = q.copy() if np.isfinite(q).all() else self._last_q if self._has_last_q else None
         if q_safe is None:
             tau = np.zeros(self.n)
@@ -563,7 +564,7 @@ class Controller:
             np.clip(tau, -self._tau_max, self._tau_max, out=tau)
             tau[~np.isfinite(tau)] = 0.0
         flags = ["nonfinite_input"]
-        self._rate_limit(tau, flags)
+        tau, _ = self._command(tau, flags)
         kappa = self._kappa_c()
         return StepResult(tau, np.zeros(self.n), Diagnostics(kappa, kappa, 0.0, self._last_psd(), 0.0,
                                                              self._bound_method, tuple(flags), 0.0))
@@ -609,13 +610,13 @@ class RobustController(Controller):
         # eq. 12: tau_0 and rho from one regressor, plus the friction-smoothing residual (NominalFriction)
         tau0, rho = self._bound.nominal_and_rho(q, qd, y)
         if self._correction is None:
-            return tau0.copy(), rho
+            return tau0, rho
         corr, residual = self._correction(qd)
         rho += residual
         return tau0 + corr, rho
 
     def _robust(self, q, xi, rho, flags):
-        rho_norm = math.sqrt(rho @ rho)
+        rho_norm = math.hypot(*rho.tolist())
         kappa_c = self.tuner.kappa
         # eq. 27: kappa_eff = max(kappa_C, 1 + ||rho||)
         kappa_eff = (1.0 + rho_norm) * self._floor_scale
@@ -623,16 +624,16 @@ class RobustController(Controller):
             kappa_eff = kappa_c
         else:
             flags.append("kappa_floor")
-        # eqs. 15-16: z = B^T P xi with the constant P = blockdiag(m_i P_unit) (Q_i = m_i Q_unit)
-        z = self._z
-        np.dot(self._p3, xi, out=z)
-        z *= self._q_diag
+        # eqs. 15-16: z = B^T P xi with the constant P = blockdiag(m_i P_unit) (Q_i = m_i Q_unit), P_unit[-1] . xi
+        # from step's product
+        u_r = np.multiply(self._z_unit, self._q_diag)
         # eqs. 19, 26: u = ... - nu_ID with nu_ID = -kappa z, i.e. u_r = +kappa_eff z (makes dV/dt < 0)
         # eq. 22 at this cycle: ||xi|| ultimately within C ||rho|| / kappa_eff
-        return z * kappa_eff, kappa_c, kappa_eff, rho_norm, self._xi_factor * rho_norm / kappa_eff
+        u_r *= kappa_eff
+        return u_r, kappa_c, kappa_eff, rho_norm, self._xi_factor * rho_norm / kappa_eff
 
     def _after(self, u_r, rho_norm, reference_qd, flags):
-        self.tuner.push(u_r, rho_norm, math.sqrt(reference_qd @ reference_qd))
+        self.tuner.push(u_r, rho_norm, math.hypot(*reference_qd.tolist()))
         if self.tuner.paused:
             flags.append("tuner_paused")
         return self.tuner.last_psd
