@@ -40,6 +40,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import httpx
@@ -57,7 +58,8 @@ from services.compose import Stack, free_port, highest_rt_priority, realtime_thr
 from services.config_api.auth import auth_headers
 from services.runtime import tune_for_latency
 from shared.cycle import ControlCycle, prepare
-from shared.deployment import build_deployment, deployment_spec, plant_spec_of
+from shared.deployment import build_deployment, deployment_spec, designed, plant_spec_of
+from shared.feasibility import hold_check
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, TrajectoryRequest, decode, encode
@@ -268,6 +270,31 @@ def in_process(cycles: int) -> dict:
             "cycles": cycles, "cycle_us": _percentiles_us(took)}
 
 
+def redeploy_work(names=("paper-2", "paper-5")) -> dict:
+    """The work of one redeployment done in this process, ms per assembly: config_api's (the message
+    read twice: checked, then designed; the hold check; the design) and a receiver's (the message read,
+    the shipped design checked and built, the cycle's side prepared)."""
+    out = {}
+    for name in names:
+        body = assembly_body(name, "paper-assemblies")
+        msg = DeploymentMsg("work", {k: body[k] for k in body if k not in ("settings", "plant")}, body["settings"],
+                            body["plant"], time.time())
+        t0 = time.perf_counter()
+        spec = deployment_spec(msg)
+        t1 = time.perf_counter()
+        hold_check(spec.model, spec.settings)
+        t2 = time.perf_counter()
+        _, design = designed(spec)
+        t3 = time.perf_counter()
+        received = deployment_spec(replace(msg, design=design))
+        t4 = time.perf_counter()
+        prepare(received, build_deployment(received))
+        t5 = time.perf_counter()
+        out[name] = {"read_ms": (t1 - t0) * 1e3, "hold_check_ms": (t2 - t1) * 1e3, "design_ms": (t3 - t2) * 1e3,
+                     "receiver_read_ms": (t4 - t3) * 1e3, "receiver_build_ms": (t5 - t4) * 1e3}
+    return out
+
+
 def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple[dict, dict]:
     with BenchStack("bench-lockstep", "lockstep", workdir) as s:
         deploy_and_wait(s.api, assembly_body("paper-5", "paper-assemblies"), 60.0, "mrrctl bench loop")
@@ -394,11 +421,16 @@ def pingpong(duration_s: float, rt_priority: int) -> dict:
     return {"round_trips_per_s": (n1 - n0) / (t1 - t0), "realtime_factor": (n1 - n0) / PINGPONG_RATE_HZ / (t1 - t0)}
 
 
-def _largest(breakdown: dict | None, quantile: str) -> str:
-    """The stage of ``breakdown`` with the largest ``quantile`` ("p50_us" / "p99_us"), with its figure."""
+CYCLE_STAGES = ("decode", "step", "guard", "encode")  # the controller's ``cycle`` stage: states in hand -> encoded
+
+
+def _largest(breakdown: dict | None, quantile: str, among: tuple[str, ...] | None = None) -> str:
+    """The stage of ``breakdown`` (of ``among`` if given) with the largest ``quantile`` ("p50_us" /
+    "p99_us"), with its figure."""
     if not breakdown:
         return "no stage timings"
-    name, figures = max(((n, f) for n, f in breakdown.items() if n != "cycle" and f["count"]),
+    name, figures = max(((n, f) for n, f in breakdown.items()
+                         if n != "cycle" and f["count"] and (among is None or n in among)),
                         key=lambda item: item[1][quantile], default=("none", {quantile: 0.0}))
     return f"{name} {quantile[:3]} {figures[quantile]:.0f} us"
 
@@ -414,6 +446,7 @@ def run(args) -> dict:
         colocated = realtime(args.colocated_s, Path(tmp), co_located=True)
         ls, redeploy = lockstep_and_redeploy(args.lockstep_s, args.redeploys, Path(tmp))
     local = in_process(args.cycles)
+    redeploy["in_process_ms"] = redeploy_work()
     floor = transport_floor(args.floor_s, rt["rt_priority"])
     ls["pingpong_realtime_factor"] = pingpong(args.pingpong_s, rt["rt_priority"])["realtime_factor"]
     controller = rt["breakdown"]["controller"] or {}
@@ -436,7 +469,7 @@ def run(args) -> dict:
                            f"controller {_largest(controller, 'p99_us')}; plant "
                            f"{_largest(rt['breakdown']['plant'], 'p99_us')}",
         "service_cycle": f"service cycle p50 {service_cycle_p50:.0f} us vs in-process "
-                         f"{local['cycle_us']['p50']:.0f} us; controller {_largest(controller, 'p50_us')}",
+                         f"{local['cycle_us']['p50']:.0f} us; controller {_largest(controller, 'p50_us', CYCLE_STAGES)}",
         "lockstep": f"lockstep {ls['realtime_factor']:.2f} vs ping-pong {ls['pingpong_realtime_factor']:.2f}; plant "
                     f"{_largest(ls['breakdown']['plant'], 'p50_us')}; controller "
                     f"{_largest(ls['breakdown']['controller'], 'p50_us')}",
@@ -445,7 +478,9 @@ def run(args) -> dict:
                          f"{_largest(colocated['breakdown']['controller'], 'p99_us')}",
         "colocated_missed": f"{colocated['missed_outside_stalls']} of {colocated['cycles_outside_stalls']} cycles; "
                             f"plant {_largest(colocated['breakdown']['plant'], 'p99_us')}",
-        "redeploy": f"phases (median ms) {json.dumps({k: round(v) for k, v in redeploy['median_phases_ms'].items()})}",
+        "redeploy": f"phases (median ms) {json.dumps({k: round(v) for k, v in redeploy['median_phases_ms'].items()})}"
+                    f"; the same work in one process (ms) "
+                    f"{json.dumps({a: {k: round(v) for k, v in w.items()} for a, w in redeploy['in_process_ms'].items()})}",
     }
     return {"realtime": rt, "colocated": colocated, "in_process": local, "lockstep": ls,
             "redeploy_ms": redeploy["median_ms"], "redeploy": redeploy, "transport_floor": floor,

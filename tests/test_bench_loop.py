@@ -30,6 +30,8 @@ def test_loop_bench_reports_every_key():
     assert result["lockstep"]["realtime_factor"] > 0 and result["lockstep"]["pingpong_realtime_factor"] > 0
     assert result["redeploy_ms"] > 0 and set(result["redeploy"]["median_phases_ms"]) == {
         "post_ms", "first_state_ms", "first_command_ms"}
+    assert all(set(work) == {"read_ms", "hold_check_ms", "design_ms", "receiver_read_ms", "receiver_build_ms"}
+               and min(work.values()) > 0 for work in result["redeploy"]["in_process_ms"].values())
     assert result["transport_floor"]["rtt_us_p50"] > 0
     assert set(result["targets_met"]) == set(TARGETS) == set(result["targets_measured"])
     assert all(isinstance(v, bool) for v in result["targets_met"].values())

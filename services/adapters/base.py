@@ -269,7 +269,7 @@ class PlantAdapter:
     # --- bus side -----------------------------------------------------------------------------
     def _send(self, data: bytes) -> None:
         self._last_bytes = data
-        self._state_pub.put(data)
+        self._state_pub.put(data, attachment=stages.stamp() if self.times is not None else None)  # the receiver's wake
         self.last_publish = time.monotonic()
 
     def _log_trip(self, reason: str) -> None:
