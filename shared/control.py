@@ -412,7 +412,7 @@ class Controller:
         self._pm = pinocchio_model(model)
         self._data = self._pm.createData()
         self._friction = deployment.friction
-        dt = self._dt = 1.0 / settings.rate_hz
+        dt = 1.0 / settings.rate_hz
         self._kd = float(gains.kd[0])
         ki, kp, kd = (float(k[0]) for k in (gains.ki, gains.kp, gains.kd))
         # (p31, p32, p33) of the per-joint P_unit; PD: (0, p21, p22) so that xi keeps int e = 0
@@ -422,16 +422,16 @@ class Controller:
         self._limit_neg = -gains.integral_limit
         self._tau_max = model.limits.torque.astype(float)
         self._tau_min = -self._tau_max
-        self.max_step = model.limits.torque_rate * self._dt  # (n,) N m per command; inf: no rate limit
+        self.max_step = model.limits.torque_rate * dt  # (n,) N m per command; inf: no rate limit
         self._reach = np.array([-self.max_step, self.max_step])
         self._window = np.empty((2, n))  # (lower, upper) of the next command
         self._lower, self._upper = self._window
         self._applied = np.zeros(n)  # the last command (the rate limit's start)
         self._bound_method = settings.bound_method if deployment.bound is not None else ""
         # the workspace: rows (int e candidate, e, de, qdd_d | q, qd, q_d, qd_d, int e so far)
-        work = self._work = np.zeros((9, n))
-        self._xi, self._terms, self._measured = work[0:3], work[0:4], work[3:9]
-        self._inputs = work[3:8].reshape(-1)  # qdd_d, q, qd, q_d, qd_d  # xi = (int e, e, de), eq. 15
+        work = np.zeros((9, n))
+        self._xi, self._terms, self._measured = work[0:3], work[0:4], work[3:9]  # xi = (int e, e, de), eq. 15
+        self._inputs = work[3:8].reshape(-1)  # qdd_d, q, qd, q_d, qd_d (a view)
         self._ie, self._e, _, self._qdd_d, self._q, self._qd, self._q_d, self._qd_d, self._integral = work
         # eq. 15 over the rows (qdd_d, q, qd, q_d, qd_d, int e so far): e, de, and int e by the rectangle rule
         self._affine = np.array([[0.0, -dt, 0.0, dt, 0.0, 1.0] if gains.integral else [0.0] * 6,
