@@ -1,7 +1,8 @@
 """The live view: a Foxglove WebSocket server (foxglove-sdk) that follows one robot's bus keys and
 publishes the channels of shared/live_view.py; the robot description also as the parameter
-``/robot_description``. ``python -m services.view --robot mrr [--port 8765]`` (or ``mrrctl view``);
-it prints ``mrrctl view: serving ws://HOST:PORT`` once it listens."""
+``/robot_description``; the topology from the bus and, every TOPOLOGY_REFRESH_S, config_api's GET
+/topology (``--api``: the pending one, the policy). ``python -m services.view --robot mrr [--port 8765]
+[--api URL]`` (or ``mrrctl view``); it prints ``mrrctl view: serving ws://HOST:PORT`` once it listens."""
 from __future__ import annotations
 
 import argparse
@@ -11,25 +12,28 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import foxglove
-import zenoh
+import httpx
 from foxglove import Channel, Parameter, Schema
 from foxglove.websocket import Capability
 
-from services.bus import CONFIG_ENV, Mailbox, close_session, end_process, follow_deployments, open_session, service_main, \
-    stop_on_signals
+from services.bus import CONFIG_ENV, Mailbox, close_session, end_process, follow_deployments, follow_latest, \
+    open_session, service_main, stop_on_signals
 from services.compose import ServiceSpec, load_compose
 from shared.deployment import deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.live_view import CHANNELS, JOINT_COMMANDS, JOINT_STATES, ROBOT_DESCRIPTION, LiveView, Payload, \
     ViewChannel
-from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, decode
+from shared.messages import DeploymentMsg, Diagnostics, JointState, Topology, TorqueCommand, decode
 
 DEFAULT_PORT = 8765
 COMPOSE_FILE = Path(__file__).resolve().parents[1] / "deploy" / "foxglove" / "compose.yaml"
 DESCRIPTION_PARAMETER = "/robot_description"  # where Foxglove's 3D panel looks for a URDF parameter
+DEFAULT_API = "http://127.0.0.1:8000"
+TOPOLOGY_REFRESH_S = 1.0  # config_api's GET /topology this often
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,18 +42,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help=f"WebSocket port (default {DEFAULT_PORT}; 0 picks a free one)")
     p.add_argument("--zenoh", metavar="CONFIG", help="Zenoh JSON5 config (default: services.bus's)")
+    p.add_argument("--api", default=DEFAULT_API,
+                   help=f"config_api URL for the topology's pending one and policy (default {DEFAULT_API})")
 
 
 class ViewServer:
     """The Foxglove server of one robot's live view: bus messages in (Zenoh callbacks), channel
     messages out. A client that subscribes to the description gets the current one again."""
 
-    def __init__(self, robot: str, host: str, port: int, zenoh_config: str | None = None):
+    def __init__(self, robot: str, host: str, port: int, zenoh_config: str | None = None, api: str = DEFAULT_API):
         if not 0 <= port < 65536:
             raise InputError("--port", f"{port} is not a TCP port (0 picks a free one)")
         self.keys = robot_keys(robot)
         self.view = LiveView()
-        self.rejected = {"state": 0, "command": 0, "diagnostics": 0, "deployment": 0}
+        self.api = api.rstrip("/")
+        self.rejected = {"state": 0, "command": 0, "diagnostics": 0, "deployment": 0, "topology": 0}
         self._lock = threading.Lock()
         self._resend = threading.Event()
         self._deployments = Mailbox()
@@ -62,14 +69,16 @@ class ViewServer:
         except RuntimeError as e:  # FoxgloveError: e.g. the port is taken
             raise InputError("--port", f"cannot listen on {host}:{port}: {e}") from None
         self.session = open_session(zenoh_config)
+        subscribe = lambda key, received: self.session.declare_subscriber(  # noqa: E731
+            key, lambda sample: received(sample.payload.to_bytes()))
         self._entities = [
-            self.session.declare_subscriber(self.keys.state, self._listener("state", JointState, self.view.state,
-                                                                            JOINT_STATES)),
-            self.session.declare_subscriber(self.keys.command, self._listener("command", TorqueCommand,
-                                                                              self.view.command, JOINT_COMMANDS)),
-            self.session.declare_subscriber(self.keys.diagnostics, self._listener("diagnostics", Diagnostics,
-                                                                                  self.view.diagnostics)),
-            *follow_deployments(self.session, self.keys, self._deployments)]
+            subscribe(self.keys.state, self._listener("state", JointState, self.view.state, JOINT_STATES)),
+            subscribe(self.keys.command, self._listener("command", TorqueCommand, self.view.command, JOINT_COMMANDS)),
+            subscribe(self.keys.diagnostics, self._listener("diagnostics", Diagnostics, self.view.diagnostics)),
+            *follow_deployments(self.session, self.keys, self._deployments),
+            # the plant publishes its topology and answers queries for it (late joiners)
+            *follow_latest(self.session, self.keys.topology, self.keys.alive("plant"),
+                           SimpleNamespace(put=self._listener("topology", Topology, self.view.topology)))]
 
     # --- the Foxglove server's listener ------------------------------------------------------
     def on_subscribe(self, client, channel) -> None:
@@ -85,15 +94,15 @@ class ViewServer:
 
     # --- bus input ----------------------------------------------------------------------------
     def _listener(self, kind: str, cls, convert, thinned: ViewChannel | None = None):
-        """A subscriber callback; a message of a ``thinned`` channel that would not be sent is not decoded."""
-        def received(sample: zenoh.Sample) -> None:
+        """A callback for a payload; a message of a ``thinned`` channel that would not be sent is not decoded."""
+        def received(data: bytes) -> None:
             t = time.time()
             if thinned is not None:
                 with self._lock:
                     if not self.view.due(thinned, t):
                         return
             try:
-                msg = decode(sample.payload.to_bytes(), cls)
+                msg = decode(data, cls)
             except InputError:
                 with self._lock:
                     self.rejected[kind] += 1
@@ -124,8 +133,23 @@ class ViewServer:
         print(f"mrrctl view: deployment {spec.id} ({spec.model.name}, {spec.model.dof} joints)", file=sys.stderr,
               flush=True)
 
+    def _poll_topology(self, stop: threading.Event) -> None:
+        """(own thread) config_api's view of the topology, every TOPOLOGY_REFRESH_S (None if unreachable)."""
+        while not stop.wait(TOPOLOGY_REFRESH_S):
+            try:
+                answer = httpx.get(f"{self.api}/topology", timeout=TOPOLOGY_REFRESH_S / 2).raise_for_status().json()
+            except (httpx.HTTPError, ValueError):
+                answer = None
+            with self._lock:
+                try:
+                    self._log(self.view.topology_state(answer, time.time()))
+                except InputError as e:
+                    self.rejected["topology"] += 1
+                    print(f"mrrctl view: {e}", file=sys.stderr, flush=True)
+
     def run(self, stop: threading.Event) -> None:
         """Take deployments and resend the description on request, until ``stop``."""
+        threading.Thread(target=self._poll_topology, args=(stop,), name="view-topology", daemon=True).start()
         while not stop.is_set():
             data = self._deployments.take(0.1)
             if data is not None:
@@ -142,12 +166,15 @@ class ViewServer:
         print(f"mrrctl view: stopped; messages refused: {self.rejected}", file=sys.stderr, flush=True)
 
 
-def view_services(robot: str, port: int, zenoh_config: Path | None = None) -> tuple[ServiceSpec, ...]:
+def view_services(robot: str, port: int, zenoh_config: Path | None = None,
+                  api_port: int = 8000) -> tuple[ServiceSpec, ...]:
     """The live view as a service of ``mrrctl up`` (deploy/foxglove/compose.yaml), on the bus of
-    ``zenoh_config`` if given (the launcher's identity on the secure bus)."""
+    ``zenoh_config`` if given (the launcher's identity on the secure bus), with the stack's config_api
+    on ``api_port``."""
     if not 0 < port < 65536:
         raise InputError("--view-port", f"{port} is not a TCP port")
-    services = load_compose(COMPOSE_FILE, {**os.environ, "PYTHON": sys.executable, "ROBOT": robot, "VIEW_PORT": port})
+    services = load_compose(COMPOSE_FILE, {**os.environ, "PYTHON": sys.executable, "ROBOT": robot, "VIEW_PORT": port,
+                                           "API_PORT": api_port})
     if zenoh_config is None:
         return services
     return tuple(dataclasses.replace(s, environment={**s.environment, CONFIG_ENV: str(zenoh_config)})
@@ -157,7 +184,7 @@ def view_services(robot: str, port: int, zenoh_config: Path | None = None) -> tu
 def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     stop_on_signals(stop)
-    view = ViewServer(args.robot, args.host, args.port, args.zenoh)
+    view = ViewServer(args.robot, args.host, args.port, args.zenoh, args.api)
     try:
         print(f"mrrctl view: serving ws://{args.host}:{view.server.port} for {view.keys.root}/*", flush=True)
         view.run(stop)

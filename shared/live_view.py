@@ -6,7 +6,9 @@ Channels (``CHANNELS``): ``/joint_states`` and ``/joint_commands`` (JSON), ``/tf
 per URDF joint, parent link -> child link), ``/robot_description`` (the active deployment's URDF as
 ``{"data": urdf}``, schema std_msgs/String as Foxglove's URDF layer reads a topic) and
 ``/diagnostics`` (JSON, plot-ready: per-joint tracking error, kappa_C, kappa_eff, 1 + ||rho||,
-max PSD_m and its band, loop latency, drops, mode, rate-limited cycles). The state-rate channels
+max PSD_m and its band, loop latency, drops, mode, rate-limited cycles) and ``/topology`` (JSON: the
+chain the plant detects, what config_api made of it, the one pending acceptance, the policy and the
+malformed topologies dropped; config_api's part from its GET /topology). The state-rate channels
 are thinned to ``rate_hz`` (log time); the description is sent on each deployment. ``layout()`` is
 the Foxglove layout of these channels, shipped as deploy/foxglove/mrrctl.json.
 """
@@ -25,7 +27,7 @@ from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Times
 from .deployment import DeploymentSpec
 from .dynamics import pinocchio_model
 from .errors import InputError
-from .messages import MODES, PLANT_STATUSES, Diagnostics, JointState, TorqueCommand
+from .messages import MODES, PLANT_STATUSES, Diagnostics, JointState, Topology, TorqueCommand
 from .model import RobotModel
 from .tuner import psd_noise_level
 from .urdf import BASE_LINK, WORLD_LINK, urdf_string
@@ -84,7 +86,14 @@ DIAGNOSTICS = _json_channel("/diagnostics", "mrrctl.view.Diagnostics", "the cont
     "psd_band_max": _OPTIONAL_NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
     "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT}, "dropped_total": _COUNT,
     "rate_limited": _COUNT, "flags": _NAMES})
-CHANNELS = (JOINT_STATES, JOINT_COMMANDS, TRANSFORMS, ROBOT_DESCRIPTION, DIAGNOSTICS)
+_OPTIONAL_STRING, _OPTIONAL_COUNT = {"type": ["string", "null"]}, {"type": ["integer", "null"], "minimum": 0}
+TOPOLOGY = _json_channel("/topology", "mrrctl.view.Topology", "the chain the plant detects (seq 0: none yet), "
+                         "what config_api made of it, the one pending acceptance and the policy (null: config_api "
+                         "not reachable)", {
+    "seq": _COUNT, "detected": _NUMBER, "library": _STRING, "modules": _NAMES, "source": _STRING,
+    "status": _OPTIONAL_STRING, "reason": _OPTIONAL_STRING, "pending_seq": _OPTIONAL_COUNT, "pending_modules": _NAMES,
+    "policy": _OPTIONAL_STRING, "dropped_total": _OPTIONAL_COUNT})
+CHANNELS = (JOINT_STATES, JOINT_COMMANDS, TRANSFORMS, ROBOT_DESCRIPTION, DIAGNOSTICS, TOPOLOGY)
 
 
 def _json(obj: dict, where: str) -> bytes:
@@ -185,6 +194,8 @@ class LiveView:
         self.period_s = 1.0 / rate_hz
         self.active: _Active | None = None
         self._last: dict[str, float] = {}  # topic -> log time of its last state-rate payload
+        self._detected: Topology | None = None  # the chain the plant reported last (the bus)
+        self._api: dict | None = None  # config_api's GET /topology answer, checked (None: not reachable)
 
     def deploy(self, spec: DeploymentSpec, t: float) -> list[Payload]:
         self.active = _Active(spec)
@@ -254,6 +265,63 @@ class LiveView:
             DIAGNOSTICS.topic), t)]
 
 
+    def topology(self, msg: Topology, t: float) -> list[Payload]:
+        """The chain the plant reports (on the bus)."""
+        self._detected = msg
+        return [self._topology(t)]
+
+    def topology_state(self, answer: dict | None, t: float) -> list[Payload]:
+        """config_api's GET /topology answer (None: not reachable); InputError naming a field it lacks."""
+        self._api = None if answer is None else _checked_topology_state(answer)
+        return [self._topology(t)]
+
+    def _topology(self, t: float) -> Payload:
+        """The newest chain of the plant's report and config_api's; what config_api made of it if it
+        has seen it; the pending one, the policy and the drops from config_api."""
+        d, api = self._detected, self._api
+        row = None if api is None else api["detected"]
+        shown = {"seq": 0, "detected": 0.0, "library": "", "modules": [], "source": ""} if d is None else \
+            {"seq": d.seq, "detected": d.time, "library": d.library, "modules": list(d.modules), "source": d.source}
+        seen = row is not None and row["detected"] >= shown["detected"]  # config_api has it (or a newer one)
+        if seen:
+            shown = {k: row[k] for k in ("seq", "detected", "library", "modules", "source")}
+        pending = None if api is None else api["pending"]
+        return Payload(TOPOLOGY, _json({
+            **shown, "status": row["status"] if seen else None, "reason": row["reason"] if seen else None,
+            "pending_seq": None if pending is None else pending["seq"],
+            "pending_modules": [] if pending is None else pending["modules"],
+            "policy": None if api is None else api["policy"],
+            "dropped_total": None if api is None else sum(api["dropped"].values())}, TOPOLOGY.topic), t)
+
+
+_TOPOLOGY_ROW = (("seq", int), ("detected", (int, float)), ("library", str), ("modules", list), ("source", str),
+                 ("status", str), ("reason", (str, type(None))))
+
+
+def _checked_topology_state(answer) -> dict:
+    """The fields of a GET /topology answer the view shows, type-checked."""
+    def check(value, types, where):
+        if isinstance(value, bool) or not isinstance(value, types):
+            raise InputError(f"GET /topology: {where}", f"unexpected value {value!r}")
+        return value
+
+    def row(value, where):
+        if value is None:
+            return None
+        check(value, dict, where)
+        out = {name: check(value.get(name), types, f"{where}.{name}") for name, types in _TOPOLOGY_ROW}
+        for k, m in enumerate(out["modules"]):
+            check(m, str, f"{where}.modules[{k}]")
+        return out
+
+    check(answer, dict, "answer")
+    dropped = check(answer.get("dropped"), dict, "dropped")
+    for reason, n in dropped.items():
+        check(n, int, f"dropped.{reason}")
+    return {"policy": check(answer.get("policy"), str, "policy"), "detected": row(answer.get("detected"), "detected"),
+            "pending": row(answer.get("pending"), "pending"), "dropped": dropped}
+
+
 # ---------------------------------------------------------------------------------------------
 # The Foxglove layout of these channels (deploy/foxglove/mrrctl.json)
 # ---------------------------------------------------------------------------------------------
@@ -272,7 +340,7 @@ def _column(*panels) -> fl.SplitContainer:
 def layout() -> fl.Layout:
     """The 3D panel (the URDF of /robot_description moved by /tf) beside plots like the paper's
     Figs. 7-9: the tracking error norm, the joint errors, kappa_C against 1 + ||rho||, max PSD_m in
-    its band; under them the mode, loop latency and drops."""
+    its band; under them the mode, loop latency, drops and the topology."""
     three_d = fl.ThreeDeePanel(title="robot", config=fl.ThreeDeeConfig(
         follow_tf=WORLD_LINK, layers={
             "grid": fl.BaseRendererGridLayerSettings(),
@@ -290,7 +358,9 @@ def layout() -> fl.Layout:
             fl.StateTransitionsSeries(value=f"{DIAGNOSTICS.topic}.mode", label="mode")])),
         _plot("loop latency", "µs", ("loop_us_p50", "p50"), ("loop_us_p99", "p99")),
         _plot("drops and limits", "count", ("dropped_total", "dropped"), ("missed_deadlines", "missed deadlines"),
-              ("rate_limited", "rate-limited cycles")))
+              ("rate_limited", "rate-limited cycles")),
+        fl.RawMessagesPanel(title="topology: detected, pending, policy", config=fl.RawMessagesConfig(
+            topic_path=TOPOLOGY.topic, expansion="all")))
     return fl.Layout(content=fl.SplitContainer(direction="row", items=[
         fl.SplitItem(proportion=2, content=fl.SplitContainer(direction="column", items=[
             fl.SplitItem(proportion=2, content=three_d), fl.SplitItem(content=loop)])),

@@ -96,10 +96,10 @@ class PrivateBus:
 
 
 def shipped_stack(bus: PrivateBus, robot: str, db: Path, api_port: int, only: tuple[str, ...] | None = None,
-                  clock: str = "lockstep") -> tuple[Stack, io.StringIO]:
-    """The services of deploy/compose.yaml (or ``only`` these, without their dependencies) on ``bus``;
-    their output goes to the returned buffer."""
-    services = stack_services(robot, clock, api_port, db)
+                  clock: str = "lockstep", extra: tuple = ()) -> tuple[Stack, io.StringIO]:
+    """The services of deploy/compose.yaml (or ``only`` these, without their dependencies) and ``extra``
+    ones on ``bus``; their output goes to the returned buffer."""
+    services = stack_services(robot, clock, api_port, db) + tuple(extra)
     if only is not None:
         services = tuple(dataclasses.replace(s, depends_on=()) for s in services if s.name in only)
     out = io.StringIO()

@@ -16,7 +16,10 @@ from services.adapters import franka
 from services.adapters.franka import FrankaAdapter, franka_torque, robot_state
 from shared.assembly import load_assembly
 from shared.errors import InputError
-from shared.messages import Diagnostics, DeploymentMsg, JointState, ResumeRequest, TorqueCommand, encode
+from services.bus import Mailbox, fetch_into
+from shared.messages import Diagnostics, DeploymentMsg, JointState, ResumeRequest, Topology, TorqueCommand, decode, \
+    encode
+from shared.model import build_model
 from stacks import PrivateBus
 from waiting import Recorder, wait_for
 
@@ -128,6 +131,17 @@ def _command(rig, tau, deployment_id: str) -> None:
     before = rig.adapter.plant.gate.last_command_seq
     rig.pubs.command.put(encode(TorqueCommand(state.seq, np.asarray(tau, float), deployment_id)))
     wait_for(lambda: rig.adapter.plant.gate.last_command_seq > before)
+
+
+def test_the_arm_reports_its_fixed_seven_joint_chain(rig):
+    """Its topology, answered to a late joiner's query: the panda assembly's modules."""
+    box = Mailbox()
+    fetch_into(rig.bus.session, rig.keys.topology, box)
+    topology = decode(wait_for(lambda: box.take(0.1), "the topology answer"), Topology)
+    panda = load_assembly("panda")
+    assert (topology.seq, topology.library, topology.modules, topology.source) == (
+        1, "panda", list(panda.modules), "franka")
+    assert build_model(panda).dof == 7
 
 
 def test_state_is_published_with_the_deployment_echo(rig):

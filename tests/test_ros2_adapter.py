@@ -17,11 +17,11 @@ import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from services.adapters.ros2 import JointMap, main
-from services.bus import open_session, wait_alive
+from services.bus import Mailbox, fetch_into, open_session, wait_alive
 from shared.assembly import load_assembly
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, JointState, TorqueCommand, encode
+from shared.messages import DeploymentMsg, JointState, Topology, TorqueCommand, decode, encode
 from shared.mjcf import mjcf_string
 from shared.model import build_model
 from stacks import free_port
@@ -33,6 +33,7 @@ ROBOT = "ros-arm"
 # paper-1's joints (21_joint_1, 21_joint_2, 22_joint_1, 22_joint_2) as the ROS side names them
 ASSEMBLY_ORDER = ["shoulder", "upper", "elbow", "wrist"]
 CONTROLLER_ORDER = ["elbow", "shoulder", "wrist", "upper"]  # the effort controller's 'joints' parameter
+PAPER_1 = ["1", "21", "4", "22"]  # its module IDs, as configured (ros2_control does not report modules)
 TORQUE_LIMIT = 75.504  # N m, every paper-1 joint (IMPROV modules 21 and 22)
 
 
@@ -70,7 +71,8 @@ def ros(tmp_path_factory):
     env = {**os.environ, "MRRCTL_ZENOH_PORT": str(port), "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "services.adapters.ros2", "--robot", ROBOT,
                              "--joints", ",".join(ASSEMBLY_ORDER),
-                             "--command-joints", ",".join(CONTROLLER_ORDER)],
+                             "--command-joints", ",".join(CONTROLLER_ORDER),
+                             "--library", "improv", "--modules", ",".join(PAPER_1)],
                             cwd=ROOT, env=env, stdout=err, stderr=subprocess.STDOUT)
     wait_for(lambda: "effort commands to" in err_path.read_text() or proc.poll() is not None, timeout_s=60.0)
     session = open_session(port=port)
@@ -190,6 +192,13 @@ def test_bad_commands_and_unmappable_deployments_send_nothing(ros):
     _publish_until_state(ros, valid_state, "d3")  # still running the deployment it could map
 
 
+def test_the_configured_module_list_is_the_robots_topology(ros):
+    box = Mailbox()
+    fetch_into(ros.session, ros.keys.topology, box)  # a late joiner's query
+    topology = decode(wait_for(lambda: box.take(0.1), "the topology answer"), Topology)
+    assert (topology.seq, topology.library, topology.modules, topology.source) == (1, "improv", PAPER_1, "ros2")
+
+
 def test_joint_maps_and_arguments_name_what_is_wrong(tmp_path, capsys):
     joints = ("a_1", "a_2")
     assert JointMap(by_joint={"a_1": "j1", "a_2": "j2"}).resolve(joints) == ("j1", "j2")
@@ -206,3 +215,7 @@ def test_joint_maps_and_arguments_name_what_is_wrong(tmp_path, capsys):
     assert "['j1'] appear more than once" in capsys.readouterr().err
     assert main(["--robot", ROBOT, "--state-topic", "/joint states"]) == 2
     assert "not a ROS 2 topic name" in capsys.readouterr().err
+    assert main(["--robot", ROBOT, "--modules", "1,21"]) == 2
+    assert "--modules and --library go together" in capsys.readouterr().err
+    assert main(["--robot", ROBOT, "--library", "improv", "--modules", "1,,21"]) == 2
+    assert "has an empty module ID" in capsys.readouterr().err

@@ -1,7 +1,8 @@
 """Topology discovery (#17): the Topology and ReconfigureRequest messages, the pure chain rules, and the
 whole stack as real processes (plant_sim in lockstep, controller, config_api on uvicorn with SQLite)
 on a private bus: the simulated robot reconfigured live, redeployed by policy auto, by confirm only
-after the accept, and an invalid or malformed topology refused with paper-5 left running."""
+after the accept, and an invalid or malformed topology refused with paper-5 left running; the live
+view (services.view, as ``mrrctl up --view`` starts it) and ``mrrctl watch`` show the pending one."""
 from __future__ import annotations
 
 import json
@@ -11,18 +12,25 @@ import httpx
 import numpy as np
 import pytest
 
+from websockets.sync.client import connect
+
 from services.cli.main import main as mrrctl
+from services.view import view_services
 from shared.errors import InputError
 from shared.keys import robot_keys
+from shared.live_view import TOPOLOGY
 from shared.messages import Diagnostics, JointState, Topology, TorqueCommand, decode, encode
 from shared.topology import chain_of, remounted, shipped_name
 from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, shipped_stack, wait_gone
-from waiting import Collector, Recorder, wait_for
+from test_view import SUBPROTOCOL, FoxgloveClient
+from waiting import TIMEOUT_S, Collector, Recorder, wait_for
 
 ROBOT = "topo"
 SCENARIO_JSON = json.loads((ROOT / "deploy" / "scenarios" / "paper-assemblies.json").read_text())
 PAPER_2 = ["1", "21", "4", "22", "5", "23"]
 PAPER_5 = ["1", "21", "4", "22", "8", "5", "23", "16"]
+OVERRIDE = {"description": "heavier payload tolerance", "relative": {"mass": 0.2, "inertia": 0.2, "com": 0.05,
+                                                                    "friction": 0.15, "motor_inertia": 0.05}}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -56,8 +64,9 @@ def test_a_new_chain_keeps_the_mounting_and_takes_the_shipped_name():
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
     bus = PrivateBus()
-    port = free_port()
-    stack, out = shipped_stack(bus, ROBOT, tmp_path_factory.mktemp("topo") / "topo.sqlite3", port)
+    port, view_port = free_port(), free_port()
+    stack, out = shipped_stack(bus, ROBOT, tmp_path_factory.mktemp("topo") / "topo.sqlite3", port,
+                               extra=view_services(ROBOT, view_port, api_port=port))
     keys = robot_keys(ROBOT)
     recorders, pids = [], []
     try:
@@ -77,7 +86,7 @@ def system(tmp_path_factory):
         assert httpx.get(f"{api}/topology").json()["policy"] == "confirm"  # the default
         diagnostics, states, topologies, commands = recorders
         yield {"api": api, "bus": bus, "out": out, "diagnostics": diagnostics, "states": states,
-               "topologies": topologies, "commands": commands}
+               "topologies": topologies, "commands": commands, "view": f"ws://127.0.0.1:{view_port}"}
     finally:
         for r in recorders:
             r.close()
@@ -134,6 +143,9 @@ def test_the_plant_reports_its_chain_and_it_is_current(system):
 def test_auto_redeploys_the_reconfigured_robot(system, monkeypatch):
     before = running(system, monkeypatch, PAPER_5)
     set_policy(system, "auto")
+    # the library's stored uncertainty override applies as for a POSTed assembly
+    api = system["api"]
+    assert httpx.put(f"{api}/libraries/improv/uncertainty", json=OVERRIDE).status_code == 200
     assert reconfigure(system, monkeypatch, PAPER_2) == 0
     topology = system["topologies"].last(lambda t: t.modules == PAPER_2)
     row = wait_for(lambda: (d := topology_state(system)["detected"])["seq"] == topology.seq and
@@ -142,6 +154,8 @@ def test_auto_redeploys_the_reconfigured_robot(system, monkeypatch):
     now = wait_for(lambda: (a := active(system))["id"] == row["deployment_id"] and a, "the new deployment active")
     assert now["assembly_name"] == "paper-2" and now["requested_by"] == f"topology:{topology.seq}"
     assert now["settings"] == before["settings"] and now["plant"] == before["plant"]  # as the running one
+    assert now["uncertainty"] == OVERRIDE and before["uncertainty"] is None
+    assert httpx.delete(f"{api}/libraries/improv/uncertainty").status_code == 200
     history = httpx.get(f"{system['api']}/deployments").json()["deployments"]
     assert history[0]["id"] == row["deployment_id"] and history[0]["requested_by"] == f"topology:{topology.seq}"
     assert "reconfigured to improv" in system["out"].getvalue()
@@ -156,13 +170,25 @@ def test_auto_redeploys_the_reconfigured_robot(system, monkeypatch):
     assert float(np.sqrt(np.mean(np.square(errors)))) < 0.05
 
 
-def test_confirm_waits_for_the_accept(system, monkeypatch):
+def test_confirm_waits_for_the_accept(system, monkeypatch, capsys):
     before = running(system, monkeypatch, PAPER_2)
     set_policy(system, "confirm")
     assert reconfigure(system, monkeypatch, PAPER_5) == 0
     topology = system["topologies"].last(lambda t: t.modules == PAPER_5)
     pending = wait_for(lambda: topology_state(system)["pending"], "the pending topology")
     assert pending["seq"] == topology.seq and pending["modules"] == PAPER_5
+    # shown by mrrctl watch and by the live view
+    capsys.readouterr()
+    assert mrrctl(["watch", "--robot", ROBOT, "--count", "1", "--api", system["api"]]) == 0
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("topology "))
+    assert line.startswith(f"topology {topology.seq} improv {PAPER_5} pending   pending {topology.seq} {PAPER_5} "
+                           f"(POST /topology/{topology.seq}/accept)   policy confirm   dropped "), line
+    with connect(system["view"], subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=TIMEOUT_S) as ws:
+        client = FoxgloveClient(ws)
+        client.subscribe({TOPOLOGY.topic})
+        client.until(lambda ms: any(m["seq"] == topology.seq and m["modules"] == PAPER_5 and m["status"] == "pending"
+                                    and m["pending_seq"] == topology.seq and m["policy"] == "confirm"
+                                    for _, _, m in ms), "the pending topology in the live view")
     states = system["states"]
     mark = len(states.items)
     wait_for(lambda: len(states.items) > mark + 200, "200 more states")  # the plant waits in its safe state
@@ -177,7 +203,7 @@ def test_confirm_waits_for_the_accept(system, monkeypatch):
     assert topology_state(system)["detected"]["status"] == "deployed"
 
 
-def test_an_invalid_topology_is_refused_and_paper_5_runs_on(system, monkeypatch):
+def test_an_invalid_topology_is_refused_and_paper_5_runs_on(system, monkeypatch, capsys):
     before = running(system, monkeypatch, PAPER_5)
     set_policy(system, "auto")
     bus, key = system["bus"], robot_keys(ROBOT).topology
@@ -196,6 +222,9 @@ def test_an_invalid_topology_is_refused_and_paper_5_runs_on(system, monkeypatch)
     for payload in (b"\xc1garbage", encode(Topology(1, time.time() + 3600, "improv", PAPER_2))):
         bus.session.put(key, payload)
     wait_for(lambda: topology_state(system)["dropped"] == {"invalid": 1, "future": 1}, "the drops counted")
+    capsys.readouterr()
+    assert mrrctl(["watch", "--robot", ROBOT, "--count", "1", "--api", system["api"]]) == 0
+    assert "dropped invalid 1, future 1" in capsys.readouterr().out
     states = system["states"]
     mark = len(states.items)
     wait_for(lambda: len(states.items) > mark + 200, "200 more states")

@@ -25,8 +25,8 @@ from services.view import view_services
 from shared.deployment import deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.live_view import CHANNELS, DIAGNOSTICS, JOINT_STATES, TRANSFORMS, LiveView, layout
-from shared.messages import Diagnostics, JointState, TorqueCommand, encode
+from shared.live_view import CHANNELS, DIAGNOSTICS, JOINT_STATES, TOPOLOGY, TRANSFORMS, LiveView, layout
+from shared.messages import Diagnostics, JointState, Topology, TorqueCommand, encode
 from shared.tuner import psd_noise_level
 from shared.urdf import TOOL_FRAME, WORLD_LINK, load_urdf
 from stacks import ROOT, PrivateBus, free_port, scenario_deployment, service_processes, wait_gone
@@ -112,6 +112,43 @@ def test_payloads_follow_the_deployment_and_match_the_urdf_kinematics():
     assert before["joint_error"] == [] and before["psd_band_min"] is None
 
 
+def _row(seq: int, detected: float, modules: list, status: str, reason=None) -> dict:
+    """A topology as config_api's GET /topology shows it."""
+    return {"id": seq, "seq": seq, "detected": detected, "library": "improv", "modules": modules, "source": "plant_sim",
+            "received": detected + 0.01, "status": status, "reason": reason, "deployment_id": None}
+
+
+def test_topology_payload_shows_the_plants_chain_and_what_config_api_made_of_it():
+    view, paper_2, paper_5 = LiveView(), ["1", "21", "4", "22", "5", "23"], ["1", "21", "4", "22", "8", "5", "23", "16"]
+    (p,) = view.topology_state(None, 1.0)  # nothing detected, config_api not reachable
+    assert p.channel is TOPOLOGY and json.loads(p.data) == {
+        "seq": 0, "detected": 0.0, "library": "", "modules": [], "source": "", "status": None, "reason": None,
+        "pending_seq": None, "pending_modules": [], "policy": None, "dropped_total": None}
+    (p,) = view.topology(Topology(2, 100.0, "improv", paper_2, "plant_sim"), 2.0)
+    shown = json.loads(p.data)  # config_api has not seen it yet
+    assert (shown["seq"], shown["modules"], shown["status"], shown["policy"]) == (2, paper_2, None, None)
+    answer = {"robot": "r", "policy": "confirm", "policy_updated": None, "policy_updated_by": None,
+              "detected": _row(2, 100.0, paper_2, "pending"), "pending": _row(2, 100.0, paper_2, "pending"),
+              "history": [], "dropped": {"invalid": 2, "future": 1}}
+    shown = json.loads(view.topology_state(answer, 3.0)[0].data)
+    assert shown == {"seq": 2, "detected": 100.0, "library": "improv", "modules": paper_2, "source": "plant_sim",
+                     "status": "pending", "reason": None, "pending_seq": 2, "pending_modules": paper_2,
+                     "policy": "confirm", "dropped_total": 3}
+    # a newer report than config_api's: shown, with no status until config_api has it
+    shown = json.loads(view.topology(Topology(3, 101.0, "improv", paper_5, "plant_sim"), 4.0)[0].data)
+    assert (shown["seq"], shown["modules"], shown["status"], shown["pending_seq"]) == (3, paper_5, None, 2)
+    # config_api's newer one (a report the view missed) wins; a refusal shows its reason
+    answer = {**answer, "detected": _row(4, 102.0, ["1", "99"], "refused", "unknown module ID '99'"), "pending": None}
+    shown = json.loads(view.topology_state(answer, 5.0)[0].data)
+    assert (shown["seq"], shown["modules"], shown["status"], shown["reason"], shown["pending_seq"]) == \
+        (4, ["1", "99"], "refused", "unknown module ID '99'", None)
+    for bad, where in (({**answer, "policy": 3}, "policy"), ({**answer, "dropped": {"x": "1"}}, "dropped.x"),
+                       ({**answer, "detected": {**answer["detected"], "modules": [1]}}, r"detected.modules\[0\]"),
+                       ({**answer, "pending": {"seq": 1}}, "pending.detected"), ([], "answer")):
+        with pytest.raises(InputError, match=f"GET /topology: {where}"):
+            view.topology_state(bad, 6.0)
+
+
 class FoxgloveClient:
     """A Foxglove WebSocket client: the server's channels, subscriptions, decoded messages."""
 
@@ -126,8 +163,10 @@ class FoxgloveClient:
         assert info["op"] == "serverInfo" and "parameters" in info["capabilities"], info
         wait_for(lambda: (self._receive(1.0), len(self.channels) >= len(CHANNELS))[1], "the advertised channels")
 
-    def subscribe(self) -> None:
-        subs = [{"id": k, "channelId": cid} for k, cid in enumerate(self.channels)]
+    def subscribe(self, topics=None) -> None:
+        """To every channel, or to those of ``topics``."""
+        subs = [{"id": k, "channelId": cid} for k, cid in enumerate(self.channels)
+                if topics is None or self.channels[cid]["topic"] in topics]
         self._topics = {s["id"]: self.channels[s["channelId"]]["topic"] for s in subs}
         self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
 
@@ -203,7 +242,9 @@ def test_view_server_streams_a_running_stack_to_a_foxglove_client(tmp_path):
             assert bus.wait_alive(stack.session, keys.alive(service), TIMEOUT_S), f"{service} never came alive"
         served = _serve(stack.session, keys, first)
         # the view starts after the deployment was published: it asks for the current one
-        view = subprocess.Popen([sys.executable, "-m", "services.view", "--robot", robot, "--port", "0"], cwd=ROOT,
+        no_api = f"http://127.0.0.1:{free_port()}"  # no config_api: the topology as the plant reports it
+        view = subprocess.Popen([sys.executable, "-m", "services.view", "--robot", robot, "--port", "0",
+                                 "--api", no_api], cwd=ROOT,
                                 env=stack.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         stack.procs.setdefault("view", []).append(view)  # stopped and checked with the others
         line = view.stdout.readline()
@@ -229,6 +270,9 @@ def test_view_server_streams_a_running_stack_to_a_foxglove_client(tmp_path):
                                 for _, m in _by_topic(messages, DIAGNOSTICS.topic)))
             messages = client.until(lambda ms: seen_all(ms, first_spec), "the first deployment's channels")
             check_streams(messages, first_spec)
+            chain = list(first_spec.assembly.modules)
+            client.until(lambda ms: any(m["modules"] == chain and m["source"] == "plant_sim" and m["policy"] is None
+                                        for _, m in _by_topic(ms, TOPOLOGY.topic)), "the plant's topology")
             client.get_parameter("/robot_description")
             client.until(lambda _: "/robot_description" in client.parameters, "the description parameter")
             client.follow_parameter("/robot_description")
@@ -282,8 +326,9 @@ def test_mrrctl_view_checks_its_arguments(capsys):
 
 
 def test_up_view_service_starts_and_reports_ready(tmp_path):
-    (spec,) = view_services("upv", 8766, tmp_path / "client.json5")
-    assert spec.name == "view" and spec.command[-4:] == ("--robot", "upv", "--port", "8766")
+    (spec,) = view_services("upv", 8766, tmp_path / "client.json5", api_port=8123)
+    assert spec.name == "view" and spec.command[-6:] == ("--robot", "upv", "--port", "8766",
+                                                         "--api", "http://127.0.0.1:8123")
     assert spec.environment[bus.CONFIG_ENV] == str(tmp_path / "client.json5")  # the launcher's identity
     with pytest.raises(InputError, match="--view-port"):
         view_services("upv", 0)

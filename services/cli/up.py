@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         services, own_config, secure_note = secure_services(services, args.secure)
         notes.append(secure_note)
     if args.view:
-        services += view_services(args.robot, args.view_port, own_config)
+        services += view_services(args.robot, args.view_port, own_config, args.port)
     stop = threading.Event()
     stop_on_signals(stop)
     session = open_session(own_config)

@@ -30,7 +30,8 @@ def topology_line(api: str) -> str:
     detected = "none" if d is None else f"{d['seq']} {d['library']} {d['modules']} {d['status']}" + (
         f" ({d['reason']})" if d["reason"] else "")
     pending = "none" if p is None else f"{p['seq']} {p['modules']} (POST /topology/{p['seq']}/accept)"
-    return f"topology {detected}   pending {pending}   policy {t['policy']}"
+    dropped = ", ".join(f"{k} {v}" for k, v in t["dropped"].items()) or "none"  # malformed topologies
+    return f"topology {detected}   pending {pending}   policy {t['policy']}   dropped {dropped}"
 
 
 def table(msg: Diagnostics, key: str, received: int, topology: str = "") -> str:
