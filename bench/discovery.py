@@ -2,7 +2,8 @@
 deployment config_api makes of it (policy auto), on the shipped lockstep stack: paper-5 following its
 named trajectory, reconfigured live to paper-2 and back (``mrrctl plant reconfigure``'s request);
 the detection time is the Topology's own stamp, the command's the bench's wall clock on arrival (one
-machine, one clock). Target: median <= 1 s."""
+machine, one clock). Target: median <= 1 s. The anchor, measured in the same run: a POST of the chain
+running (``post_ms``: request -> first command of its deployment), the path a person would take."""
 from __future__ import annotations
 
 import io
@@ -27,6 +28,7 @@ from shared.messages import ReconfigureRequest, Topology, TorqueCommand, decode,
 ROOT = Path(__file__).resolve().parents[1]
 CHAINS = {"paper-2": ["1", "21", "4", "22", "5", "23"], "paper-5": ["1", "21", "4", "22", "8", "5", "23", "16"]}
 TIMEOUT_S = 30.0
+ANCHORS = 2  # POSTs of the running chain, the anchor
 
 
 def discovery_ms(swaps: int = 4) -> float:
@@ -80,13 +82,27 @@ def discovery(swaps: int = 4) -> dict:
                         raise RuntimeError(f"topology {detected.seq} not deployed and running: {row}")
                     time.sleep(0.01)
                 samples.append((commands[row["deployment_id"]] - detected.time) * 1e3)
+            anchors = []
+            running = httpx.get(f"{api}/assemblies/{httpx.get(f'{api}/deployment').json()['active']['assembly_id']}"
+                                ).json()["body"]  # the chain as the topology deployed it
+            for _ in range(ANCHORS):
+                sent = time.time()
+                record = deploy_and_wait(api, {**running, "settings": data["control"], "plant": data["plant"]},
+                                         60.0, "bench")
+                while record["id"] not in commands:
+                    if time.time() > sent + TIMEOUT_S:
+                        raise RuntimeError(f"no command of deployment {record['id']}")
+                    time.sleep(0.01)
+                anchors.append((commands[record["id"]] - sent) * 1e3)
         finally:
             for sub in subs:
                 sub.undeclare()
             stack.stop()
             close_session(session)
     return {"samples_ms": samples, "median_ms": statistics.median(samples),
-            "what": "topology detected on the plant -> first TorqueCommand of its deployment (policy auto)"}
+            "what": "topology detected on the plant -> first TorqueCommand of its deployment (policy auto)",
+            "post_ms": statistics.median(anchors), "ratio_to_post": statistics.median(samples) / statistics.median(anchors),
+            "load_average": list(os.getloadavg())}
 
 
 if __name__ == "__main__":

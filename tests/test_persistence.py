@@ -85,6 +85,32 @@ def test_version_2_database_gains_the_design_column_in_place(tmp_path):
         assert db.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
 
 
+def test_version_3_database_gains_the_topology_tables_and_keeps_its_rows(tmp_path):
+    """A database as the release before topology discovery left it: migration 4 adds the topologies
+    and the policy; they persist, and a topology a crash left deploying is refused on the next start."""
+    path = tmp_path / "v3.sqlite3"
+    version_2_database(path)
+    with sqlite3.connect(path) as db:
+        db.executescript(f"{MIGRATIONS[2]}; UPDATE schema_version SET version = 3;")
+        assert "topologies" not in {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    store = Store(path)
+    assert store.schema_version() == 4 and store.deployment("old").status == "active"
+    assert store.topologies(5) == [] and store.topology_policy("r") is None
+    store.set_topology_policy("r", "auto", "alice")
+    first = store.add_topology(1, 100.0, "improv", ["1", "21"], "plant_sim", "pending")
+    second = store.add_topology(2, 101.0, "improv", ["1", "21", "4"], "plant_sim", "deploying")
+    assert store.topology(first.id).status == "superseded"  # a newer report replaces the pending one
+    store.close()
+    store = Store(path)
+    assert store.fail_interrupted() == 0  # no deployment was computing; the topology was deploying
+    row = store.topology(second.id)
+    assert (row.status, row.modules, row.seq) == ("refused", ["1", "21", "4"], 2) and "interrupted" in row.reason
+    assert store.topology_policy("r")[::2] == ("auto", "alice")
+    with pytest.raises(sqlite3.IntegrityError):  # the schema keeps the policy to the known ones
+        store.set_topology_policy("r", "sometimes", "mallory")
+    store.close()
+
+
 def test_the_service_opens_a_version_2_database_and_deploys_on_it(tmp_path):
     path = tmp_path / "v2.sqlite3"
     version_2_database(path)

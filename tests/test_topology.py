@@ -103,9 +103,9 @@ def active(system) -> dict:
     return httpx.get(f"{system['api']}/deployment").json()["active"]
 
 
-def reconfigure(system, monkeypatch, modules) -> int:
+def reconfigure(system, monkeypatch, modules, *options: str) -> int:
     monkeypatch.setenv("MRRCTL_ZENOH_PORT", str(system["bus"].port))
-    return mrrctl(["plant", "reconfigure", "--robot", ROBOT, *modules])
+    return mrrctl(["plant", "reconfigure", "--robot", ROBOT, *options, *modules])
 
 
 def set_policy(system, policy: str) -> None:
@@ -208,7 +208,7 @@ def test_an_invalid_topology_is_refused_and_paper_5_runs_on(system, monkeypatch,
     set_policy(system, "auto")
     bus, key = system["bus"], robot_keys(ROBOT).topology
     # what the plant cannot build it refuses, and keeps running
-    assert reconfigure(system, monkeypatch, ["1", "21", "99"]) == 1
+    assert reconfigure(system, monkeypatch, ["1", "21", "99"], "--timeout", "3") == 1
     wait_for(lambda: "reconfiguration refused, keeping the running chain" in system["out"].getvalue(),
              "the plant's refusal")
     # a robot reporting an unknown module or a broken chain (what real hardware may detect)
@@ -218,6 +218,11 @@ def test_an_invalid_topology_is_refused_and_paper_5_runs_on(system, monkeypatch,
         row = wait_for(lambda: (d := topology_state(system)["detected"])["seq"] == 100 + k and
                        d["status"] == "refused" and d, "the refusal")
         assert words in row["reason"], row
+    # policy off: a valid chain is only shown
+    set_policy(system, "off")
+    bus.session.put(key, encode(Topology(102, time.time(), "improv", PAPER_2, "test")))
+    row = wait_for(lambda: (d := topology_state(system)["detected"])["seq"] == 102 and d, "the ignored topology")
+    assert (row["status"], row["reason"], row["deployment_id"]) == ("ignored", "policy off", None)
     # malformed ones are dropped and counted
     for payload in (b"\xc1garbage", encode(Topology(1, time.time() + 3600, "improv", PAPER_2))):
         bus.session.put(key, payload)
