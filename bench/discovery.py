@@ -26,14 +26,16 @@ from shared.keys import robot_keys
 from shared.messages import ReconfigureRequest, Topology, TorqueCommand, decode, encode
 
 ROOT = Path(__file__).resolve().parents[1]
-CHAINS = {"paper-2": ["1", "21", "4", "22", "5", "23"], "paper-5": ["1", "21", "4", "22", "8", "5", "23", "16"]}
+CHAINS = {name: json.loads((ROOT / "deploy" / "assemblies" / f"{name}.json").read_text())["modules"]
+          for name in ("paper-2", "paper-5")}
 TIMEOUT_S = 30.0
+TARGET_MS = 1000.0  # the median's target
 ANCHORS = 2  # POSTs of the running chain, the anchor
 
 
 def discovery_ms(swaps: int = 4) -> float:
     """The median of ``swaps`` reconfigurations, detection -> first command of the new deployment, ms."""
-    return statistics.median(discovery(swaps)["samples_ms"])
+    return discovery(swaps)["median_ms"]
 
 
 def discovery(swaps: int = 4) -> dict:
@@ -101,6 +103,7 @@ def discovery(swaps: int = 4) -> dict:
             close_session(session)
     return {"samples_ms": samples, "median_ms": statistics.median(samples),
             "what": "topology detected on the plant -> first TorqueCommand of its deployment (policy auto)",
+            "target_ms": TARGET_MS, "target_met": statistics.median(samples) <= TARGET_MS,
             "post_ms": statistics.median(anchors), "ratio_to_post": statistics.median(samples) / statistics.median(anchors),
             "load_average": list(os.getloadavg())}
 

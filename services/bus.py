@@ -116,6 +116,17 @@ def wait_alive(session: zenoh.Session, key: str, timeout_s: float) -> bool:
         time.sleep(0.05)
 
 
+def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
+    """Whether a subscriber of ``publisher``'s key is known to its session within ``timeout_s`` (a
+    put from a session just opened is lost before that)."""
+    deadline = time.monotonic() + timeout_s
+    while not publisher.matching_status.matching:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.01)
+    return True
+
+
 class Mailbox:
     """A single-slot mailbox between a Zenoh callback and a loop thread: ``put`` replaces the held
     item (the latest wins), ``take`` waits for one."""

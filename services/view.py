@@ -33,7 +33,8 @@ DEFAULT_PORT = 8765
 COMPOSE_FILE = Path(__file__).resolve().parents[1] / "deploy" / "foxglove" / "compose.yaml"
 DESCRIPTION_PARAMETER = "/robot_description"  # where Foxglove's 3D panel looks for a URDF parameter
 DEFAULT_API = "http://127.0.0.1:8000"
-TOPOLOGY_REFRESH_S = 1.0  # config_api's GET /topology this often
+TOPOLOGY_REFRESH_S = 1.0  # config_api's GET /topology this often,
+TOPOLOGY_TIMEOUT_S = 2.0  # waiting this long for it
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -137,7 +138,7 @@ class ViewServer:
         """(own thread) config_api's view of the topology, every TOPOLOGY_REFRESH_S (None if unreachable)."""
         while not stop.wait(TOPOLOGY_REFRESH_S):
             try:
-                answer = httpx.get(f"{self.api}/topology", timeout=TOPOLOGY_REFRESH_S / 2).raise_for_status().json()
+                answer = httpx.get(f"{self.api}/topology", timeout=TOPOLOGY_TIMEOUT_S).raise_for_status().json()
             except (httpx.HTTPError, ValueError):
                 answer = None
             with self._lock:

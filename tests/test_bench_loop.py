@@ -31,6 +31,7 @@ def test_loop_bench_reports_every_key():
     assert result["redeploy_ms"] > 0 and set(result["redeploy"]["median_phases_ms"]) == {
         "post_ms", "first_state_ms", "first_command_ms"}
     assert result["transport_floor"]["rtt_us_p50"] > 0
+    assert result["discovery_ms"] > 0
     assert set(result["targets_met"]) == set(TARGETS) == set(result["targets_measured"])
     assert all(isinstance(v, bool) for v in result["targets_met"].values())
     assert set(result["held_back_by"]) == {k for k, met in result["targets_met"].items() if not met}

@@ -129,6 +129,14 @@ def running(system, monkeypatch, modules) -> dict:
     return now
 
 
+def watch_topology_line(system, capsys) -> str:
+    """The topology line of one ``mrrctl watch`` table."""
+    capsys.readouterr()
+    assert mrrctl(["watch", "--robot", ROBOT, "--count", "1", "--api", system["api"]]) == 0
+    out = capsys.readouterr().out
+    return next((x for x in out.splitlines() if x.startswith("topology")), out)
+
+
 def first_command_of(system, deployment_id: str) -> float:
     return wait_for(lambda: next((t for t, c in system["commands"].items if c.deployment_id == deployment_id), None),
                     f"a command of {deployment_id}")
@@ -178,9 +186,7 @@ def test_confirm_waits_for_the_accept(system, monkeypatch, capsys):
     pending = wait_for(lambda: topology_state(system)["pending"], "the pending topology")
     assert pending["seq"] == topology.seq and pending["modules"] == PAPER_5
     # shown by mrrctl watch and by the live view
-    capsys.readouterr()
-    assert mrrctl(["watch", "--robot", ROBOT, "--count", "1", "--api", system["api"]]) == 0
-    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("topology "))
+    line = watch_topology_line(system, capsys)
     assert line.startswith(f"topology {topology.seq} improv {PAPER_5} pending   pending {topology.seq} {PAPER_5} "
                            f"(POST /topology/{topology.seq}/accept)   policy confirm   dropped "), line
     with connect(system["view"], subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=TIMEOUT_S) as ws:
@@ -227,9 +233,8 @@ def test_an_invalid_topology_is_refused_and_paper_5_runs_on(system, monkeypatch,
     for payload in (b"\xc1garbage", encode(Topology(1, time.time() + 3600, "improv", PAPER_2))):
         bus.session.put(key, payload)
     wait_for(lambda: topology_state(system)["dropped"] == {"invalid": 1, "future": 1}, "the drops counted")
-    capsys.readouterr()
-    assert mrrctl(["watch", "--robot", ROBOT, "--count", "1", "--api", system["api"]]) == 0
-    assert "dropped invalid 1, future 1" in capsys.readouterr().out
+    line = watch_topology_line(system, capsys)
+    assert "invalid 1" in line.split("dropped ")[-1] and "future 1" in line.split("dropped ")[-1], line
     states = system["states"]
     mark = len(states.items)
     wait_for(lambda: len(states.items) > mark + 200, "200 more states")

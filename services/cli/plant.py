@@ -5,7 +5,9 @@ from __future__ import annotations
 import queue
 import time
 
-from services.bus import close_session, open_session, wait_alive
+import zenoh
+
+from services.bus import close_session, open_session, wait_alive, wait_matching
 from services.plant_sim import loop
 from shared.errors import InputError
 from shared.keys import robot_keys
@@ -59,11 +61,13 @@ def reconfigure(args) -> int:
     session = open_session(args.zenoh)
     topologies: queue.Queue = queue.Queue()
     sub = session.declare_subscriber(keys.topology, lambda sample: topologies.put(sample.payload.to_bytes()))
+    pub = session.declare_publisher(keys.reconfigure, reliability=zenoh.Reliability.RELIABLE)
     try:
-        if not wait_alive(session, keys.alive("plant"), ALIVE_TIMEOUT_S):
-            print(f"mrrctl plant reconfigure: no plant of robot {args.robot!r} on the bus", flush=True)
+        # the plant's token, then its subscriber known to this new session: else the request is lost
+        if not (wait_alive(session, keys.alive("plant"), ALIVE_TIMEOUT_S) and wait_matching(pub, ALIVE_TIMEOUT_S)):
+            print(f"mrrctl plant reconfigure: no simulated plant of robot {args.robot!r} on the bus", flush=True)
             return 1
-        session.put(keys.reconfigure, payload)
+        pub.put(payload)
         deadline = time.monotonic() + args.timeout
         while (left := deadline - time.monotonic()) > 0:
             try:
@@ -77,7 +81,7 @@ def reconfigure(args) -> int:
                       f"{topology.modules}", flush=True)
                 return 0
     finally:
-        close_session(session, sub)
+        close_session(session, sub, pub)
     print(f"mrrctl plant reconfigure: no topology {list(args.modules)} from robot {args.robot!r} within "
           f"{args.timeout:g} s: the plant refused it (see its log) or is not a simulated one", flush=True)
     return 1

@@ -18,12 +18,13 @@ from shared.messages import Diagnostics, decode
 
 REFRESH_S = 0.2  # table redraws at most this often
 TOPOLOGY_REFRESH_S = 1.0  # GET /topology at most this often
+TOPOLOGY_TIMEOUT_S = 2.0  # and waits this long for it (a loaded machine)
 
 
 def topology_line(api: str) -> str:
     """The detected topology, the pending one and the policy, as config_api reports them."""
     try:
-        t = httpx.get(f"{api}/topology", timeout=0.5).raise_for_status().json()
+        t = httpx.get(f"{api}/topology", timeout=TOPOLOGY_TIMEOUT_S).raise_for_status().json()
     except (httpx.HTTPError, ValueError) as e:
         return f"topology: not available from {api} ({type(e).__name__})"
     d, p = t["detected"], t["pending"]
