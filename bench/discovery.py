@@ -6,6 +6,7 @@ machine, one clock). Target: median <= 1 s. The anchor, measured in the same run
 running (``post_ms``: request -> first command of its deployment), the path a person would take."""
 from __future__ import annotations
 
+import argparse
 import io
 import json
 import os
@@ -45,7 +46,7 @@ def discovery(swaps: int = 4) -> dict:
         env = {**os.environ, "MRRCTL_ZENOH_PORT": str(bus_port), "PYTHONUNBUFFERED": "1"}
         session = open_session(port=bus_port)
         stack = Stack(stack_services(keys.robot, "lockstep", api_port, Path(tmp) / "d.sqlite3"), env=env,
-                      out=io.StringIO(), colour=False, liveliness=lambda key: wait_alive(session, key, 0.0))
+                      out=(out := io.StringIO()), colour=False, liveliness=lambda key: wait_alive(session, key, 0.0))
         api, headers = f"http://127.0.0.1:{api_port}", auth_headers()
         topologies: list[Topology] = []
         commands: dict[str, float] = {}  # deployment id -> wall-clock arrival of its first command
@@ -96,6 +97,8 @@ def discovery(swaps: int = 4) -> dict:
                         raise RuntimeError(f"no command of deployment {record['id']}")
                     time.sleep(0.01)
                 anchors.append((commands[record["id"]] - sent) * 1e3)
+        except RuntimeError as e:
+            raise RuntimeError(f"{e}; the stack's output ends:\n{out.getvalue()[-4000:]}") from None
         finally:
             for sub in subs:
                 sub.undeclare()
@@ -109,4 +112,9 @@ def discovery(swaps: int = 4) -> dict:
 
 
 if __name__ == "__main__":
-    print(json.dumps(discovery()))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--swaps", type=int, default=4, help="reconfigurations measured (default 4)")
+    swaps = parser.parse_args().swaps
+    if swaps < 1:
+        parser.error(f"--swaps must be at least 1, got {swaps}")
+    print(json.dumps(discovery(swaps)))
