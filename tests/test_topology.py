@@ -19,7 +19,7 @@ from services.view import view_services
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.live_view import TOPOLOGY
-from shared.messages import Diagnostics, JointState, Topology, TorqueCommand, decode, encode
+from shared.messages import Diagnostics, JointState, ReconfigureRequest, Topology, TorqueCommand, decode, encode
 from shared.topology import chain_of, remounted, shipped_name
 from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, shipped_stack, wait_gone
 from test_view import SUBPROTOCOL, FoxgloveClient
@@ -213,10 +213,16 @@ def test_an_invalid_topology_is_refused_and_paper_5_runs_on(system, monkeypatch,
     before = running(system, monkeypatch, PAPER_5)
     set_policy(system, "auto")
     bus, key = system["bus"], robot_keys(ROBOT).topology
-    # what the plant cannot build it refuses, and keeps running
-    assert reconfigure(system, monkeypatch, ["1", "21", "99"], "--timeout", "3") == 1
-    wait_for(lambda: "reconfiguration refused, keeping the running chain" in system["out"].getvalue(),
-             "the plant's refusal")
+    # a chain that cannot be built: mrrctl names the module and sends nothing; the plant itself refuses
+    # such a request (from another client), and keeps running
+    capsys.readouterr()
+    assert reconfigure(system, monkeypatch, ["1", "21", "99"]) == 2
+    assert "assembly.modules[2]: unknown module ID '99'" in capsys.readouterr().err
+    assert reconfigure(system, monkeypatch, PAPER_5) == 0  # the running chain: nothing to do
+    assert "runs this chain already" in capsys.readouterr().out
+    bus.session.put(robot_keys(ROBOT).reconfigure, encode(ReconfigureRequest(["1", "21", "99"])))
+    wait_for(lambda: "reconfiguration refused, keeping the running chain: assembly.modules[2]: unknown module ID "
+                     "'99'" in system["out"].getvalue(), "the plant's refusal")
     # a robot reporting an unknown module or a broken chain (what real hardware may detect)
     for k, (modules, words) in enumerate(((["1", "21", "99"], "unknown module ID '99'"),
                                           (["1", "21", "4", "22", "5", "23", "16", "4"], "connector"))):

@@ -7,11 +7,13 @@ import time
 
 import zenoh
 
-from services.bus import close_session, open_session, wait_alive, wait_matching
+from services.bus import Mailbox, close_session, fetch_into, open_session, wait_alive, wait_matching
 from services.plant_sim import loop
+from shared.assembly import assembly_from_dict
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import ReconfigureRequest, Topology, decode, encode
+from shared.model import build_model
 
 ALIVE_TIMEOUT_S = 5.0
 
@@ -36,8 +38,10 @@ def add_parser(subparsers) -> None:
     r = actions.add_parser("reconfigure", help="swap the simulated robot's chain (it stops safely first)",
                            description="Publish a ReconfigureRequest on mrrctl/<robot>/reconfigure: the simulated "
                                        "plant stops safely, swaps to the new chain and publishes its topology; it "
-                                       "waits in its safe state until a deployment for the chain arrives. Exit 0 "
-                                       "once the new topology is on the bus, 1 if it is not within --timeout.")
+                                       "waits in its safe state until a deployment for the chain arrives. The chain "
+                                       "is built here first (exit 2 naming the module at fault). Exit 0 once the "
+                                       "new topology is on the bus (or the robot runs this chain already), 1 if "
+                                       "it is not within --timeout.")
     r.add_argument("--robot", required=True, help="robot name: keys mrrctl/<robot>/...")
     r.add_argument("modules", nargs="+", metavar="MODULE", help="module IDs of the new chain, base first")
     r.add_argument("--library", default="", help="the modules' library (default: the running chain's)")
@@ -54,6 +58,14 @@ def run(args) -> int:
     return loop.run(args)
 
 
+def _running_chain(session, keys) -> Topology | None:
+    """The topology the plant answers a query with (None: none, or not in time)."""
+    box = Mailbox()
+    fetch_into(session, keys.topology, box, ALIVE_TIMEOUT_S)
+    data = box.take(ALIVE_TIMEOUT_S)
+    return None if data is None else decode(data, Topology)
+
+
 def reconfigure(args) -> int:
     keys = robot_keys(args.robot)
     payload = encode(ReconfigureRequest(list(args.modules), args.library))
@@ -67,6 +79,13 @@ def reconfigure(args) -> int:
         if not (wait_alive(session, keys.alive("plant"), ALIVE_TIMEOUT_S) and wait_matching(pub, ALIVE_TIMEOUT_S)):
             print(f"mrrctl plant reconfigure: no simulated plant of robot {args.robot!r} on the bus", flush=True)
             return 1
+        running = _running_chain(session, keys)
+        if running is not None:  # checked here first, so that the error names the module at fault
+            library = args.library or running.library
+            if (library, list(args.modules)) == (running.library, running.modules):
+                print(f"robot {args.robot!r} runs this chain already: topology {running.seq}", flush=True)
+                return 0
+            build_model(assembly_from_dict({"name": "reconfigure", "library": library, "modules": list(args.modules)}))
         pub.put(payload)
         deadline = time.monotonic() + args.timeout
         while (left := deadline - time.monotonic()) > 0:
