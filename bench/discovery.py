@@ -2,9 +2,11 @@
 deployment config_api makes of it (policy auto), on the shipped lockstep stack: paper-5 following its
 named trajectory, reconfigured live to paper-2 and back (``mrrctl plant reconfigure``'s request);
 the detection time is the Topology's own stamp, the command's the bench's wall clock on arrival (one
-machine, one clock). Target: median <= 1 s."""
+machine, one clock). Target: median <= 1 s. The anchor, measured in the same run: a POST of the chain
+running (``post_ms``: request -> first command of its deployment), the path a person would take."""
 from __future__ import annotations
 
+import argparse
 import io
 import json
 import os
@@ -25,13 +27,16 @@ from shared.keys import robot_keys
 from shared.messages import ReconfigureRequest, Topology, TorqueCommand, decode, encode
 
 ROOT = Path(__file__).resolve().parents[1]
-CHAINS = {"paper-2": ["1", "21", "4", "22", "5", "23"], "paper-5": ["1", "21", "4", "22", "8", "5", "23", "16"]}
+CHAINS = {name: json.loads((ROOT / "deploy" / "assemblies" / f"{name}.json").read_text())["modules"]
+          for name in ("paper-2", "paper-5")}
 TIMEOUT_S = 30.0
+TARGET_MS = 1000.0  # the median's target
+ANCHORS = 2  # POSTs of the running chain, the anchor
 
 
 def discovery_ms(swaps: int = 4) -> float:
     """The median of ``swaps`` reconfigurations, detection -> first command of the new deployment, ms."""
-    return statistics.median(discovery(swaps)["samples_ms"])
+    return discovery(swaps)["median_ms"]
 
 
 def discovery(swaps: int = 4) -> dict:
@@ -41,7 +46,7 @@ def discovery(swaps: int = 4) -> dict:
         env = {**os.environ, "MRRCTL_ZENOH_PORT": str(bus_port), "PYTHONUNBUFFERED": "1"}
         session = open_session(port=bus_port)
         stack = Stack(stack_services(keys.robot, "lockstep", api_port, Path(tmp) / "d.sqlite3"), env=env,
-                      out=io.StringIO(), colour=False, liveliness=lambda key: wait_alive(session, key, 0.0))
+                      out=(out := io.StringIO()), colour=False, liveliness=lambda key: wait_alive(session, key, 0.0))
         api, headers = f"http://127.0.0.1:{api_port}", auth_headers()
         topologies: list[Topology] = []
         commands: dict[str, float] = {}  # deployment id -> wall-clock arrival of its first command
@@ -80,14 +85,36 @@ def discovery(swaps: int = 4) -> dict:
                         raise RuntimeError(f"topology {detected.seq} not deployed and running: {row}")
                     time.sleep(0.01)
                 samples.append((commands[row["deployment_id"]] - detected.time) * 1e3)
+            anchors = []
+            running = httpx.get(f"{api}/assemblies/{httpx.get(f'{api}/deployment').json()['active']['assembly_id']}"
+                                ).json()["body"]  # the chain as the topology deployed it
+            for _ in range(ANCHORS):
+                sent = time.time()
+                record = deploy_and_wait(api, {**running, "settings": data["control"], "plant": data["plant"]},
+                                         60.0, "bench")
+                while record["id"] not in commands:
+                    if time.time() > sent + TIMEOUT_S:
+                        raise RuntimeError(f"no command of deployment {record['id']}")
+                    time.sleep(0.01)
+                anchors.append((commands[record["id"]] - sent) * 1e3)
+        except RuntimeError as e:
+            raise RuntimeError(f"{e}; the stack's output ends:\n{out.getvalue()[-4000:]}") from None
         finally:
             for sub in subs:
                 sub.undeclare()
             stack.stop()
             close_session(session)
     return {"samples_ms": samples, "median_ms": statistics.median(samples),
-            "what": "topology detected on the plant -> first TorqueCommand of its deployment (policy auto)"}
+            "what": "topology detected on the plant -> first TorqueCommand of its deployment (policy auto)",
+            "target_ms": TARGET_MS, "target_met": statistics.median(samples) <= TARGET_MS,
+            "post_ms": statistics.median(anchors), "ratio_to_post": statistics.median(samples) / statistics.median(anchors),
+            "load_average": list(os.getloadavg())}
 
 
 if __name__ == "__main__":
-    print(json.dumps(discovery()))
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--swaps", type=int, default=4, help="reconfigurations measured (default 4)")
+    swaps = parser.parse_args().swaps
+    if swaps < 1:
+        parser.error(f"--swaps must be at least 1, got {swaps}")
+    print(json.dumps(discovery(swaps)))

@@ -33,6 +33,7 @@ def test_loop_bench_reports_every_key():
     assert all(set(work) == {"read_ms", "hold_check_ms", "design_ms", "receiver_read_ms", "receiver_build_ms"}
                and min(work.values()) > 0 for work in result["redeploy"]["in_process_ms"].values())
     assert result["transport_floor"]["rtt_us_p50"] > 0
+    assert result["discovery_ms"] > 0
     assert set(result["targets_met"]) == set(TARGETS) == set(result["targets_measured"])
     assert all(isinstance(v, bool) for v in result["targets_met"].values())
     assert set(result["held_back_by"]) == {k for k, met in result["targets_met"].items() if not met}
