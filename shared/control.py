@@ -177,8 +177,9 @@ class Deployment:
     bound: object | None  # shared.bounds bound (None for id_pid, which needs none)
     classical: ClassicalConstants | None  # only for the classical controller
     warnings: tuple[str, ...] = ()  # what the design accepted against the sampling rule (allow_kappa_over_cap)
-    xi_bound_factor: float = 0.0  # C of eq. 22: ||xi|| ultimately <= C ||rho|| / kappa_eff (robust only)
-    xi_bound: float = 0.0  # eq. 22 per deployment: C max ||rho|| / (1 + max ||rho||) over the floor check's states
+    # C of eq. 22: ||xi|| ultimately <= C / kappa_P, kappa_P = (kappa_eff - 1) / ||rho|| (phi_P = 1) (robust only)
+    xi_bound_factor: float = 0.0
+    xi_bound: float = 0.0  # eq. 22 per deployment: C, kappa_P >= 1 whenever kappa_eff >= 1 + ||rho|| (eq. 27)
 
 
 class Diagnostics(NamedTuple):
@@ -189,7 +190,7 @@ class Diagnostics(NamedTuple):
     error_norm: float  # ||q_d - q||
     bound_method: str
     flags: tuple[str, ...]  # "nonfinite_input", "saturated", "rate_limited", "kappa_floor", "tuner_paused"
-    xi_bound: float = 0.0  # eq. 22 at this cycle: C ||rho|| / kappa_eff (robust; 0 for the baselines)
+    xi_bound: float = 0.0  # eq. 22 at this cycle: C ||rho|| / (kappa_eff - 1) (robust; 0 for the baselines)
 
 
 class StepResult(NamedTuple):
@@ -226,7 +227,7 @@ def make_deployment(model: RobotModel, settings: ControlSettings | None = None, 
     if settings.controller == "robust":
         rho_max = _floor_check(model, settings, gains, bound, friction, warnings)
         xi_factor = gains.ultimate_bound_factor(settings.eta)
-        xi_bound = xi_factor * rho_max / (1.0 + rho_max)  # eq. 22 with kappa_eff >= 1 + ||rho|| (eq. 27)
+        xi_bound = xi_factor  # eq. 22 at kappa_P = 1, the least that eq. 27 lets kappa_P be
     if settings.controller != "classical":
         classical = None
     elif classical is None:
@@ -628,8 +629,9 @@ class RobustController(Controller):
         np.dot(self._p3, xi, out=z)
         z *= self._q_diag
         # eqs. 19, 26: u = ... - nu_ID with nu_ID = -kappa z, i.e. u_r = +kappa_eff z (makes dV/dt < 0)
-        # eq. 22 at this cycle: ||xi|| ultimately within C ||rho|| / kappa_eff
-        return z * kappa_eff, kappa_c, kappa_eff, rho_norm, self._xi_factor * rho_norm / kappa_eff
+        # eq. 22 at this cycle: C / kappa_P with kappa_eff = kappa_P ||rho|| + phi_P, phi_P = 1 (eq. 19)
+        xi_bound = self._xi_factor * rho_norm / (kappa_eff - 1.0) if rho_norm > 0.0 else 0.0
+        return z * kappa_eff, kappa_c, kappa_eff, rho_norm, xi_bound
 
     def _after(self, u_r, rho_norm, reference_qd, flags):
         self.tuner.push(u_r, rho_norm, math.sqrt(reference_qd @ reference_qd))

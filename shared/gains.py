@@ -47,8 +47,8 @@ class Gains:
         return self.p_unit.shape[0] == 3
 
     def ultimate_bound_factor(self, eta: float) -> float:
-        """C with ||xi|| <= C ||rho|| / kappa_eff: eq. 22 for P = blockdiag(m_i P_unit), lambda_M =
-        eta lambda_M,max, lambda_m = lambda_min_min / eta and kappa_P ||rho|| + phi_P = kappa_eff."""
+        """C with ||xi|| ultimately <= C / kappa_P: eq. 22 for P = blockdiag(m_i P_unit), lambda_M =
+        eta lambda_M,max and lambda_m = lambda_min_min / eta (kappa_P ||rho|| + phi_P = kappa_eff, eq. 19)."""
         # eq. 22: lambda_M / (kappa_P lambda_m sigma_min(B^T P)) sqrt(lambda_max(P) / lambda_min(P))
         eig = np.linalg.eigvalsh(self.p_unit)
         m = self.q_diag

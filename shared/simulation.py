@@ -72,7 +72,7 @@ class SimulationResult:
     wall_s: float  # wall time of the loop (the deployment's design time excluded)
     # eq. 22 check (robust runs): ||xi|| with the controller's integral and the true e, de; its bound
     xi_norm: np.ndarray | None = None  # (k,)
-    xi_bound: np.ndarray | None = None  # (k,) C ||rho|| / kappa_eff of that cycle
+    xi_bound: np.ndarray | None = None  # (k,) eq. 22 of that cycle, C ||rho|| / (kappa_eff - 1)
     rho10_norm: np.ndarray | None = None  # (k,) ||rho|| for the model errors x10 (paper Fig. 9), same states
 
     @property
@@ -264,15 +264,19 @@ def metrics(result: SimulationResult) -> dict:
 
 def xi_metrics(result: SimulationResult) -> dict:
     """eq. 22 against the run: how often ||xi|| was above that cycle's bound, over the run and
-    after the first cycle inside it (the transient)."""
+    after the first cycle inside it (the transient), and how loose the bound was: the least ratio
+    of bound to ||xi|| over the cycles (1: attained)."""
     if result.xi_norm is None:
         return {"xi_bound_max": None, "xi_norm_max": None, "xi_outside_bound_fraction": None,
-                "xi_outside_after_transient_fraction": None}
+                "xi_outside_after_transient_fraction": None, "xi_bound_over_norm_min": None}
     outside = result.xi_norm > result.xi_bound
     inside = np.flatnonzero(~outside)
+    moving = result.xi_norm > 0
     return {"xi_bound_max": float(result.xi_bound.max()), "xi_norm_max": float(result.xi_norm.max()),
             "xi_outside_bound_fraction": float(outside.mean()),
-            "xi_outside_after_transient_fraction": float(outside[inside[0]:].mean()) if inside.size else 1.0}
+            "xi_outside_after_transient_fraction": float(outside[inside[0]:].mean()) if inside.size else 1.0,
+            "xi_bound_over_norm_min": float(np.min(result.xi_bound[moving] / result.xi_norm[moving]))
+            if moving.any() else None}
 
 
 # ---------------------------------------------------------------------------------------------

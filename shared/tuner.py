@@ -6,10 +6,13 @@ corresponds to torque-noise standard deviations [sigma_u,min, sigma_u,max] (eqs.
 
 Two estimators of PSD_m (``ControlSettings.tuner_psd``): "paper", the periodogram of the one batch
 that just completed (eq. 29, the paper's); "welch", a calmer estimate at the same update rate: the
-last WELCH_BATCHES batches (fewer right after a start or a pause) cut into segments of one batch
-length with 50 % overlap (7 segments over 4 batches), each mean-removed and Hamming-windowed, their
-PSDs averaged (Welch 1967). Its scatter is about 1/sqrt(5) of the periodogram's, for a delay of up
-to 4 batches.
+last WELCH_BATCHES = 16 batches (fewer right after a start or a pause) cut into segments of one batch
+length with 50 % overlap (31 segments), each mean-removed and Hamming-windowed, their PSDs averaged
+(Welch 1967). Its scatter is about 1/sqrt(16 · 1.8) of the periodogram's, for a delay of up to 16
+batches (4 s at 500 Hz). Why 16: with a constant P the robust torque's high-frequency level still
+drifts with the trajectory (about 7 % over a few seconds on paper-5), and the hysteresis of eq. 31
+parks kappa_C at the band edge it entered from; 4 batches (0.77 of the updates in the band after
+the first entry on paper-5) and 8 (0.79) left too much of the scatter, 16 reach 0.83.
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ import numpy as np
 from .errors import InputError
 
 TUNER_PSD = ("paper", "welch")
-WELCH_BATCHES = 4  # batches the Welch estimate spans
+WELCH_BATCHES = 16  # batches the Welch estimate spans
 
 
 def hamming(length: int) -> np.ndarray:

@@ -16,6 +16,7 @@ import pytest
 
 import shared.control
 import shared.deployment
+from services.cli.deploy import describe
 from services.config_api.deployer import Deployer
 from services.config_api.schemas import AssemblyIn
 from services.config_api.store import MIGRATIONS, Store
@@ -303,3 +304,5 @@ def test_a_design_beyond_the_sampling_cap_is_refused_or_deployed_with_its_warnin
     assert any("sampling cap" in w for w in answer.json()["summary"]["warnings"])
     latest = httpx.get(f"{api['url']}/deployment").json()["latest"]
     assert any("sampling cap" in w for w in latest["summary"]["warnings"]) and latest["summary"]["xi_bound"] > 0
+    printed = describe({**latest, "activated": latest["created"] + 1.0})  # what `mrrctl deploy` prints once active
+    assert "\nwarning: " in printed and "sampling cap" in printed.split("\nwarning: ", 1)[1]

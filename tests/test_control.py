@@ -139,7 +139,7 @@ def test_step_is_eq6_with_the_robust_term_and_the_kappa_floor(paper5):
     kappa = max(dep.gains.kappa_init, 1.0 + np.linalg.norm(rho))
     assert kappa > dep.gains.kappa_init and "kappa_floor" in r.diagnostics.flags
     assert r.diagnostics.kappa_eff == pytest.approx(kappa, rel=1e-12)
-    assert r.diagnostics.xi_bound == pytest.approx(dep.xi_bound_factor * np.linalg.norm(rho) / kappa, rel=1e-12)
+    assert r.diagnostics.xi_bound == pytest.approx(dep.xi_bound_factor * np.linalg.norm(rho) / (kappa - 1), rel=1e-12)
     p = g.p_unit[-1]
     z = g.q_diag * (p[0] * integral + p[1] * e + p[2] * de)  # B^T P xi, P = P_unit x diag(m), constant
     np.testing.assert_allclose(r.tau_robust, kappa * z, rtol=1e-10)

@@ -1,14 +1,17 @@
 """config_api's Deployer when the controller refuses a deployment: the controller's diagnostics flag
 ``deployment_rejected`` while it keeps running the active one, so the pending deployment is stored as
-failed and the active one is what late joiners are answered with again (the bus link is recorded;
-no bus)."""
+failed and the active one is what late joiners are answered with again; and after a restart with a
+stored design of an older version (the bus link is recorded; no bus)."""
 from __future__ import annotations
 
 import asyncio
+import json
+import sqlite3
 
 from services.config_api.deployer import Deployer
 from services.config_api.schemas import AssemblyIn
 from services.config_api.store import Store
+from shared.deployment import DESIGN_VERSION, build_deployment, deployment_spec
 from shared.messages import DeploymentMsg, Diagnostics, decode
 from test_config_api import PAPER_2, RecordingLink
 
@@ -43,3 +46,36 @@ def test_a_deployment_the_controller_refuses_fails_and_the_active_one_is_publish
     assert active.id == first.id and latest.id == second.id and latest.status == "failed"
     link.on_diagnostics(diagnostics(first.id, ["deployment_rejected"]))  # nothing pending any more
     assert len(link.published) == 3 and store.deployment(first.id).status == "active"
+
+
+def test_a_stored_design_of_an_older_version_is_redesigned_on_restart(tmp_path, capsys):
+    """A deployment stored (real SQLite file) with a design of an older DESIGN_VERSION, as an older
+    release wrote it: after a restart it is designed again from its stored inputs (logged), stays
+    active, and what is published is a current design that a controller accepts."""
+    path = tmp_path / "d.sqlite3"
+    store, link = Store(path), RecordingLink()
+    _, first = asyncio.run(Deployer(store, link).deploy(AssemblyIn(**PAPER_2, settings=FAST), "t"))
+    link.on_diagnostics(diagnostics(first.id, []))
+    current = store.deployment(first.id).design
+    store.close()
+    old = {**current, "version": DESIGN_VERSION - 1, "digest": "0" * 64,  # the fields version 1 had
+           "gains": {k: v for k, v in current["gains"].items() if k not in ("q_diag", "lambda_min_min", "omega_requested")}}
+    del old["warnings"], old["xi_bound"]
+    with sqlite3.connect(path) as db:
+        db.execute("UPDATE deployments SET design = ? WHERE id = ?", (json.dumps(old), first.id))
+    capsys.readouterr()
+
+    store, link = Store(path), RecordingLink()
+    deployer = Deployer(store, link)
+    row = store.deployment(first.id)
+    assert row.status == "active" and deployer.active().row.id == first.id
+    assert row.design["version"] == DESIGN_VERSION and row.design["gains"]["q_diag"] == current["gains"]["q_diag"]
+    assert row.summary["design_digest"] == row.design["digest"] == current["digest"]
+    [(data, put)] = link.published
+    msg = decode(data, DeploymentMsg)
+    assert put and msg.id == first.id and msg.design == row.design
+    build_deployment(deployment_spec(msg))  # what the controller does with it: accepted
+    printed = capsys.readouterr().out
+    assert f"deployment {first.id} (active) has a design of version {DESIGN_VERSION - 1}" in printed
+    assert f"deployment {first.id} redesigned" in printed
+    store.close()

@@ -218,11 +218,13 @@ def test_eq22_bound_per_deployment_and_per_cycle(paper5):
     sigma = np.linalg.svd(P[-paper5.dof:], compute_uv=False)
     expected = (1.1 * g.lambda_m_max) / (g.lambda_min_min / 1.1 * sigma.min()) * np.sqrt(eig[-1] / eig[0])
     assert dep.xi_bound_factor == pytest.approx(expected, rel=1e-9)
-    assert 0 < dep.xi_bound < dep.xi_bound_factor
+    # eq. 19 with phi_P = 1: kappa_P = (kappa_eff - 1) / ||rho|| >= 1 by eq. 27, so C / kappa_P <= C
+    assert dep.xi_bound == dep.xi_bound_factor > 0
     ctl = make_controller(dep)
     q = np.full(6, 0.2)
     d = ctl.step(q, np.full(6, 0.5), Reference(q + 0.01, np.full(6, 0.5), np.zeros(6))).diagnostics
-    assert d.xi_bound == pytest.approx(dep.xi_bound_factor * d.rho_norm / d.kappa_eff, rel=1e-12)
+    kappa_p = (d.kappa_eff - 1.0) / d.rho_norm
+    assert kappa_p >= 1.0 and d.xi_bound == pytest.approx(dep.xi_bound_factor / kappa_p, rel=1e-12)
 
 
 def test_diagnostics_xi_bound_is_optional_on_the_wire():

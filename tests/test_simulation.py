@@ -218,7 +218,7 @@ def test_xi_bound_and_psd_after_entry_metrics_count_from_the_first_cycle_inside(
     m = metrics(r)
     assert m["xi_outside_bound_fraction"] == pytest.approx(101 / 1000)
     assert m["xi_outside_after_transient_fraction"] == pytest.approx(1 / 900)
-    assert m["xi_norm_max"] == 5.0 and m["xi_bound_max"] == 1.0
+    assert m["xi_norm_max"] == 5.0 and m["xi_bound_max"] == 1.0 and m["xi_bound_over_norm_min"] == 0.2
     assert m["psd_in_band_after_entry_fraction"] == pytest.approx(3 / 4)  # from the 2nd update on
     assert m["kappa_floor_x10_fraction"] == 1.0  # kappa_C 10 below 1 + 12 throughout
 
@@ -308,6 +308,9 @@ def test_cli_sim_json_and_figures(tmp_path, capsys):
         assert r["rms_error_after_disturbance_rad"] is None  # the step at 25 s is after 1.5 s
     assert out["runs"][0]["kappa_final"] > 0 and out["runs"][1]["kappa_final"] is None
     assert out["runs"][1]["psd_in_band_fraction"] is None
+    robust, id_pid = out["runs"]  # eq. 22 against the run: the robust one only
+    assert robust["xi_outside_after_transient_fraction"] == 0.0 and robust["xi_bound_over_norm_min"] > 1.0
+    assert id_pid["xi_outside_bound_fraction"] is None
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert pngs == ["paper-payload-disturbance-error_norm.png", "paper-payload-disturbance-joint_errors.png",
                     "paper-payload-disturbance-tuning.png"]
@@ -317,7 +320,7 @@ def test_cli_sim_json_and_figures(tmp_path, capsys):
 def test_cli_sim_table_and_bad_input(capsys):
     assert main(["sim", "paper-alternative", "--duration", "0.5"]) == 0
     text = capsys.readouterr().out
-    assert "classical" in text and "robust" in text
+    assert "classical" in text and "robust" in text and "ξ out of eq. 22" in text
     assert main(["sim", "nope"]) == 2
     assert "scenario" in capsys.readouterr().err
     assert main(["sim", "panda", "--duration", "-1"]) == 2
@@ -329,6 +332,7 @@ def test_cli_paper_writes_a_report_with_every_claim(tmp_path, capsys):
     report = (tmp_path / "report.md").read_text()
     assert "## Claims" in report
     assert "3 Monte Carlo runs of 50 random configurations" in report
+    assert "## Eq. 22: the ultimate bound on ‖ξ‖" in report and "| paper-payload-disturbance | paper-5 |" in report
     for name in ("paper-payload-disturbance", "panda"):  # both PSD estimators side by side
         assert f"| {name} | paper |" in report and f"| {name} | welch |" in report
     for number in range(1, 6):

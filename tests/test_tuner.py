@@ -8,7 +8,7 @@ import pytest
 import scipy.signal
 
 from shared.errors import InputError
-from shared.tuner import KappaTuner, hamming, mean_psd, psd_noise_level
+from shared.tuner import WELCH_BATCHES, KappaTuner, hamming, mean_psd, psd_noise_level
 
 RATE = 500.0
 CUTOFF = 50.0
@@ -129,7 +129,7 @@ def test_cutoff_above_nyquist_is_refused():
 
 def test_welch_estimate_is_unbiased_and_calmer_on_white_noise():
     """tuner_psd "welch": the same 2 sigma^2 T_s (eq. 30) on white noise, the updates' scatter well
-    below the one-batch periodogram's (theory: about 1/sqrt(5) with 7 half-overlapping Hamming
+    below the one-batch periodogram's (theory: about 1/sqrt(29) with 31 half-overlapping Hamming
     segments); a pause empties its history, so the next update uses one batch again."""
     rng = np.random.default_rng(8)
     noise = rng.normal(0.0, 2.6, (200 * L, 3))
@@ -137,16 +137,16 @@ def test_welch_estimate_is_unbiased_and_calmer_on_white_noise():
     for psd in ("paper", "welch"):
         tuner = KappaTuner(3, rate_hz=RATE, window=L, gain=0.0, sigma_u_min=2.4, sigma_u_max=2.8, cutoff_hz=CUTOFF,
                            pause_speed=0.02, kappa_init=40.0, kappa_max=1e6, psd=psd)
-        feed(tuner, noise[:4 * L])  # the Welch history filled
+        feed(tuner, noise[:WELCH_BATCHES * L])  # the Welch history filled
         values = []
-        for k in range(4, 200):
+        for k in range(WELCH_BATCHES, 200):
             feed(tuner, noise[k * L:(k + 1) * L])
             values.append(tuner.last_psd)
         estimates[psd] = np.array(values)
     # max over 3 joints of PSD_m: the level is near 2 sigma^2 T_s (the max biases it up a little)
     for v in estimates.values():
         assert np.median(v) == pytest.approx(psd_noise_level(2.6, RATE), rel=0.15)
-    assert np.std(estimates["welch"]) < 0.6 * np.std(estimates["paper"])
+    assert np.std(estimates["welch"]) < 0.35 * np.std(estimates["paper"])
     tuner = KappaTuner(3, rate_hz=RATE, window=L, gain=0.0, sigma_u_min=2.4, sigma_u_max=2.8, cutoff_hz=CUTOFF,
                        pause_speed=0.02, kappa_init=40.0, kappa_max=1e6, psd="welch")
     feed(tuner, noise[:3 * L])

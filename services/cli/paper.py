@@ -5,6 +5,7 @@ tuner side by side (``tuner_psd`` "paper" and "welch", robust runs at delay 0), 
 with the metrics and, per claim of the paper and delay, whether these runs support it."""
 from __future__ import annotations
 
+import argparse
 import datetime
 import math
 import time
@@ -15,10 +16,12 @@ import numpy as np
 from tqdm import tqdm
 
 from shared.assembly import load_assembly
+from shared.control import make_deployment
 from shared.gains import inertia_eigenvalue_samples
 from shared.model import build_model
 from shared.errors import InputError
 from shared.simulation import PRE_DISTURBANCE_S, PSD_SETTLING_S, load_scenario
+from shared.tuner import TUNER_PSD, WELCH_BATCHES
 
 from .sim import check_arguments, run_records, simulate
 
@@ -31,6 +34,10 @@ FEW_SECONDS = 5.0
 MOST_OF_THE_TIME = 0.5
 ESTIMATOR_SCENARIOS = ("paper-payload-disturbance", "panda")  # tuner_psd "paper" vs "welch"
 ESTIMATOR_TARGET = 0.8  # max PSD_m in the band in this share of the updates after it first enters
+# simulated seconds of the estimator runs where the scenario's own length never reaches the band: on the
+# Panda, kappa_C from 40 at lambda 0.0025 needs about 200 s (its torque-rate limit makes the PSD grow
+# about as kappa_C, not kappa_C^2); None: the scenario's length
+ESTIMATOR_DURATION_S = {"paper-payload-disturbance": None, "panda": 320.0}
 FIG3_ASSEMBLY = "paper-5"  # the paper's Fig. 3 is of a 6-joint assembly
 
 
@@ -147,33 +154,79 @@ REPORT_COLUMNS = (("rms_error_rad", "RMS ‖e‖ [rad]"), ("max_error_rad", "max
                   ("realtime_factor", "realtime ×"))
 
 
-def estimator_lines(estimators: list[tuple[str, str, dict]]) -> list[str]:
-    """The tuner's two PSD estimators side by side: (scenario, tuner_psd, robust record) each."""
+def estimator_lines(estimators: list[tuple[str, str, float, dict]]) -> list[str]:
+    """The tuner's two PSD estimators side by side: (scenario, tuner_psd, seconds, robust record) each."""
     lines = ["## The tuner's PSD estimator (`tuner_psd`)", "",
              "Robust runs at delay 0, the same λ and band. \"paper\": the periodogram of each 128-sample batch "
-             "(eq. 29); \"welch\": at the same update rate, the last 4 batches in 7 half-overlapping Hamming "
-             f"segments, averaged. Target: max PSD_m in the band in ≥ {ESTIMATOR_TARGET:g} of the updates after "
-             "it first enters.", "",
-             "| scenario | tuner_psd | in band after entry | in band after 5 s | κ_C final | RMS ‖e‖ [rad] | target |",
-             "|---|---|---|---|---|---|---|"]
-    for name, psd, r in estimators:
+             f"(eq. 29); \"welch\": at the same update rate, the last {WELCH_BATCHES} batches in "
+             f"{2 * WELCH_BATCHES - 1} half-overlapping Hamming segments, averaged (shared/tuner.py). Target: max "
+             f"PSD_m in the band in ≥ {ESTIMATOR_TARGET:g} of the updates after it first enters. The Panda's runs "
+             "are longer than its scenario: in 60 s κ_C does not bring its PSD into the band with either estimator.",
+             "", "| scenario | tuner_psd | simulated [s] | in band after entry | in band after 5 s | κ_C final | "
+             "RMS ‖e‖ [rad] | target |", "|---|---|---|---|---|---|---|---|"]
+    for name, psd, seconds, r in estimators:
         after = r["psd_in_band_after_entry_fraction"]
         met = "never entered" if after is None else ("met" if after >= ESTIMATOR_TARGET else "**not met**")
-        lines.append(f"| {name} | {psd} | {_fmt(after)} | {_fmt(r['psd_in_band_fraction'])} | "
+        lines.append(f"| {name} | {psd} | {seconds:g} | {_fmt(after)} | {_fmt(r['psd_in_band_fraction'])} | "
                      f"{_fmt(r['kappa_final'])} | {_fmt(r['rms_error_rad'])} | {met} |")
     return lines + [""]
 
 
+def xi_lines(sections: list[tuple], factors: dict[str, dict]) -> list[str]:
+    """eq. 22 against the robust runs at delay 0, and what its constant C is made of (``factors``:
+    per assembly, see ``bound_factors``)."""
+    lines = ["## Eq. 22: the ultimate bound on ‖ξ‖", "",
+             "Per cycle the bound is C / κ_P with κ_eff = κ_P ‖ρ‖ + φ_P, φ_P = 1 (eq. 19), i.e. C ‖ρ‖ / (κ_eff − 1); "
+             "per deployment it is C (κ_P ≥ 1 by eq. 27). ξ = (∫e, e, ė) with the true e, ė. Constant P, "
+             "noise-aware ρ.", "",
+             "| scenario | assembly | max ‖ξ‖ | max bound | min bound / ‖ξ‖ | ‖ξ‖ outside | outside after transient |"
+             " κ_C < 1 + ‖ρ×10‖ |", "|---|---|---|---|---|---|---|---|"]
+    for scenario, _, delay, records, _ in sections:
+        if delay != 0:
+            continue
+        for r in records:
+            if r["controller"] == "robust":
+                lines.append(f"| {scenario.name} | {r['assembly']} | {_fmt(r['xi_norm_max'])} | "
+                             f"{_fmt(r['xi_bound_max'])} | {_fmt(r['xi_bound_over_norm_min'])} | "
+                             f"{_fmt(r['xi_outside_bound_fraction'])} | "
+                             f"{_fmt(r['xi_outside_after_transient_fraction'])} | "
+                             f"{_fmt(r['kappa_floor_x10_fraction'])} |")
+    lines += ["", "The bound holds but is loose by the paper's formula itself: C = λ_M / (λ_m σ_min(BᵀP)) · "
+              "√(λ_max(P) / λ_min(P)) (λ_M = η λ_M,max, λ_m = λ_min,min / η over the Monte Carlo), and its "
+              "factors are:", "", "| assembly | C | λ_M / λ_m | 1 / σ_min(BᵀP) | √cond(P) |", "|---|---|---|---|---|"]
+    for name, f in factors.items():
+        lines.append(f"| {name} | {_fmt(f['c'])} | {_fmt(f['mass_ratio'])} | {_fmt(f['inverse_sigma'])} | "
+                     f"{_fmt(f['sqrt_cond'])} |")
+    return lines + ["", "1 / σ_min(BᵀP) stands for ‖ξ‖ ≤ ‖z‖ / σ_min(BᵀP), which BᵀP (n × 3n) gives only on "
+                        "the directions it sees, and √cond(P) is large because P weighs ∫e, e and ė very "
+                        "differently; neither depends on the run, so the bound is far above the error "
+                        "whatever the tracking.", ""]
+
+
+def bound_factors(scenario) -> dict:
+    """The factors of eq. 22's C for the scenario's first assembly, as ``xi_lines`` shows them."""
+    s = scenario.control
+    g = make_deployment(build_model(scenario.assemblies[0]), s).gains
+    eig = np.linalg.eigvalsh(np.kron(g.p_unit, np.diag(g.q_diag)))
+    sigma = float(g.q_diag.min() * np.linalg.norm(g.p_unit[-1]))
+    return {"c": g.ultimate_bound_factor(s.eta), "mass_ratio": s.eta * s.eta * g.lambda_m_max / g.lambda_min_min,
+            "inverse_sigma": 1.0 / sigma, "sqrt_cond": math.sqrt(eig[-1] / eig[0])}
+
+
 def report_markdown(sections: list[tuple], claims: dict[int, list[Claim]], seed, out_dir: Path,
-                    estimators: list[tuple[str, str, dict]] = (), fig3: tuple[Path, int, int, float] | None = None) -> str:
+                    estimators: list[tuple[str, str, float, dict]] = (),
+                    fig3: tuple[Path, int, int, float] | None = None, factors: dict[str, dict] | None = None) -> str:
     """``sections``: (scenario, duration_s, delay_cycles, records, figure paths) per run of a scenario;
     ``claims``: the claims judged per command delay; ``estimators``: see ``estimator_lines``;
-    ``fig3``: (figure, runs, samples per run, seconds it took)."""
+    ``fig3``: (figure, runs, samples per run, seconds it took); ``factors``: see ``xi_lines``."""
     delays = sorted(claims)
     lines = ["# mrrctl: the paper's simulations (Nainer & Giusti, RA-L 2022, Sec. IV-V)", "",
              f"Generated by `mrrctl paper` on {datetime.datetime.now().isoformat(timespec='seconds')}"
              f" (seed: {'scenario default' if seed is None else seed}). Errors use the true joint positions; "
              "the controllers see only the noisy measurements.", "",
+             "The robust controller runs with one constant P per deployment (Q_i = m_i Q_unit, m_i the Monte Carlo "
+             "minimum of M0_ii) and the noise-aware ρ (the friction mismatch enclosed for true velocities within "
+             "±4 σ_q̇ of the measured one, Coulomb reversals included), as deployed.", "",
              "Every run goes through the deployed path: the control cycle that the controller service runs "
              "(`shared.cycle`, with each module's torque-rate limit inside the controller step, so that the "
              "tuner measures the torque applied) and the plant's command gate (`shared.safety`). Delay 0 applies "
@@ -193,6 +246,8 @@ def report_markdown(sections: list[tuple], claims: dict[int, list[Claim]], seed,
         lines += ["", f"Evidence at delay {d}:", ""]
         lines += [f"- claim {c.number}: {c.evidence}" for c in claims[d]]
     lines += [""]
+    if factors is not None:
+        lines += xi_lines(sections, factors)
     if estimators:
         lines += estimator_lines(estimators)
     if fig3 is not None:
@@ -248,12 +303,18 @@ def run(args) -> int:
                 results, figures = simulate(scenario, args, progress, delay_cycles=delay, figures=delay == 0)
                 sections.append((scenario, duration, delay, run_records(results), figures))
     estimators = []
-    for scenario in (s for s in scenarios if s.name in ESTIMATOR_SCENARIOS):
-        paper = next(r for s, _, d, recs, _ in sections if s is scenario and d == 0 for r in recs
-                     if r["controller"] == "robust")
-        welch = replace(scenario, controllers=("robust",), control=replace(scenario.control, tuner_psd="welch"))
-        estimators += [(scenario.name, "paper", paper),
-                       (scenario.name, "welch", run_records(simulate(welch, args, delay_cycles=0, figures=False)[0])[0])]
+    for scenario, duration in ((s, d) for s, d in zip(scenarios, durations) if s.name in ESTIMATOR_SCENARIOS):
+        longer = ESTIMATOR_DURATION_S[scenario.name] if args.duration is None else None
+        run_args = args if longer is None else argparse.Namespace(**{**vars(args), "duration": longer})
+        for psd in TUNER_PSD:
+            if psd == "paper" and longer is None:  # the scenario's own robust run at delay 0
+                record = next(r for s, _, d, recs, _ in sections if s is scenario and d == 0 for r in recs
+                              if r["controller"] == "robust")
+            else:
+                one = replace(scenario, controllers=("robust",), control=replace(scenario.control, tuner_psd=psd))
+                record = run_records(simulate(one, run_args, delay_cycles=0, figures=False)[0])[0]
+            estimators.append((scenario.name, psd, longer or duration, record))
+    factors = {s.assemblies[0].name: bound_factors(s) for s in scenarios if s.name in ESTIMATOR_SCENARIOS}
     from .figures import write_monte_carlo
     start = time.perf_counter()
     model = build_model(load_assembly(FIG3_ASSEMBLY))
@@ -266,7 +327,7 @@ def run(args) -> int:
               for delay in DELAYS}
     args.out.mkdir(parents=True, exist_ok=True)
     report = args.out / "report.md"
-    report.write_text(report_markdown(sections, claims, args.seed, args.out, estimators, fig3))
+    report.write_text(report_markdown(sections, claims, args.seed, args.out, estimators, fig3, factors))
     for delay in DELAYS:
         for c in claims[delay]:
             verdict = "not run" if c.holds is None else ("supported" if c.holds else "NOT supported")

@@ -1,5 +1,7 @@
 """``mrrctl sim NAME``: run one scenario offline (plant and controller in this process) and print
-its metrics per (assembly, controller); ``--out DIR`` also writes the scenario's figures."""
+its metrics per (assembly, controller), among them eq. 22 checked against the simulated error (how
+often ||xi|| was outside the bound, and the bound over ||xi||); ``--out DIR`` also writes the
+scenario's figures."""
 from __future__ import annotations
 
 import json
@@ -15,7 +17,9 @@ TABLE_COLUMNS = (("rms_error_rad", "RMS ‖e‖ rad"), ("max_error_rad", "max �
                  ("rms_error_after_disturbance_rad", "RMS after dist."), ("torque_rms_nm", "RMS τ N m"),
                  ("torque_highfreq_rms_nm", "HF RMS τ N m"), ("kappa_final", "κ_C final"),
                  ("psd_in_band_fraction", "PSD in band"), ("rate_limited_fraction", "rate-limited"),
-                 ("realtime_factor", "realtime ×"))
+                 ("xi_outside_bound_fraction", "ξ out of eq. 22"),
+                 ("xi_outside_after_transient_fraction", "… after transient"),
+                 ("xi_bound_over_norm_min", "eq. 22 / ‖ξ‖ min"), ("realtime_factor", "realtime ×"))
 
 
 def add_parser(subparsers) -> None:

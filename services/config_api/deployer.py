@@ -6,7 +6,9 @@ off the event loop (``designed``: the Monte Carlo gains), store the design and p
 the controller's diagnostics to know when it runs. One deployment request is handled at a time.
 
 After a restart the stored design is published again as it was (no new Monte Carlo); a stored
-deployment whose design no longer matches its inputs (the library's files changed) is failed."""
+deployment whose design no longer matches its inputs (the library's files changed) is failed, and
+one whose design is of an older ``DESIGN_VERSION`` (this release designs differently) is designed
+again from its stored inputs (logged; failed if the new design refuses it)."""
 from __future__ import annotations
 
 import asyncio
@@ -18,7 +20,7 @@ import numpy as np
 
 from shared.assembly import assembly_from_dict
 from shared.control import Deployment
-from shared.deployment import DeploymentSpec, build_deployment, deployment_spec, designed
+from shared.deployment import DESIGN_VERSION, DeploymentSpec, build_deployment, deployment_spec, designed
 from shared.errors import InputError
 from shared.feasibility import MAX_JOINTS, hold_check
 from shared.library import LIBRARIES_ROOT, with_uncertainty
@@ -34,6 +36,10 @@ from .store import DeploymentRow, Store, UncertaintyRow
 
 _LIBRARY_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _DRAFT = "request"  # the id of a request's message while it is checked, before it is stored
+
+
+def log(text: str) -> None:
+    print(f"config_api: {text}", flush=True)
 
 
 @dataclass(frozen=True, eq=False)
@@ -110,11 +116,14 @@ class Deployer:
             try:
                 check_library(self.store.assembly(row.assembly_id).body.get("library", ""))
                 spec = deployment_spec(self.message(row))
-                if row.design is not None:  # its digest checked as the controller checks it, no Monte
+                if row.design is not None and row.design.get("version") != DESIGN_VERSION:
+                    row = self._redesign(row, spec)
+                elif row.design is not None:  # its digest checked as the controller checks it, no Monte
                     build_deployment(spec)  # Carlo (a row stored before designs were: its controller designs it)
                 built = Built(row, spec.model)
             except InputError as e:  # the library changed under a stored assembly or design
                 self.store.mark_failed(row.id, f"cannot be rebuilt after a restart: {e}")
+                log(f"deployment {row.id} ({row.status}) failed after the restart: {e}")
                 continue
             if status == "active":
                 self._active = built
@@ -123,6 +132,19 @@ class Deployer:
         newest = self._pending or self._active
         if newest is not None:
             self.link.publish_deployment(self.message(newest.row))
+
+    def _redesign(self, row: DeploymentRow, spec: DeploymentSpec) -> DeploymentRow:
+        """A stored design of an older DESIGN_VERSION: designed again from the stored inputs, its
+        summary and design stored in place (the status kept); InputError if refused now."""
+        old = row.design.get("version")
+        log(f"deployment {row.id} ({row.status}) has a design of version {old!r}, this release designs version "
+            f"{DESIGN_VERSION}: designing it again from its stored inputs")
+        deployment, design = designed(spec)
+        described = summary(deployment, design)
+        described["warnings"] += hold_check(spec.model, spec.settings, self.max_joints)
+        self.store.set_design(row.id, described, design)
+        log(f"deployment {row.id} redesigned (digest {design['digest'][:12]})")
+        return self.store.deployment(row.id)
 
     def message(self, row: DeploymentRow) -> DeploymentMsg:
         body = self.store.assembly(row.assembly_id).body

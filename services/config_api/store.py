@@ -236,6 +236,12 @@ class Store:
             self._db.execute("UPDATE deployments SET status = 'pending', summary = ?, design = ? WHERE id = ?",
                              (json.dumps(summary), None if design is None else json.dumps(design), deployment_id))
 
+    def set_design(self, deployment_id: str, summary: dict, design: dict) -> None:
+        """A new summary and design for a stored deployment (designed again), its status kept."""
+        with self._lock:
+            self._db.execute("UPDATE deployments SET summary = ?, design = ? WHERE id = ?",
+                             (json.dumps(summary), json.dumps(design), deployment_id))
+
     def mark_failed(self, deployment_id: str, error: str) -> None:
         with self._lock:
             self._db.execute("UPDATE deployments SET status = 'failed', error = ? WHERE id = ?",

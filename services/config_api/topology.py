@@ -29,16 +29,12 @@ from shared.model import build_model
 from shared.topology import DEFAULT_POLICY, POLICIES, chain_of, check_policy, remounted
 
 from .auth import requester
-from .deployer import Deployer, check_library
+from .deployer import Deployer, check_library, log
 from .schemas import CHANGES, INVALID, STRICT, AssemblyCreated, AssemblyIn, ErrorAnswer
 from .store import TopologyRow
 
 MAX_FUTURE_S = 60.0  # a detection time further ahead of this clock is refused (it would mask every later one)
 HISTORY = 20  # topologies shown by GET /topology
-
-
-def log(text: str) -> None:
-    print(f"config_api: {text}", flush=True)
 
 
 class TopologyFollower:
