@@ -225,7 +225,7 @@ def make_deployment(model: RobotModel, settings: ControlSettings | None = None, 
         velocity_noise=settings.velocity_noise_sigmas * settings.sigma_qd)
     warnings, xi_factor, xi_bound = [], 0.0, 0.0
     if settings.controller == "robust":
-        rho_max = _floor_check(model, settings, gains, bound, friction, warnings)
+        _floor_check(model, settings, gains, bound, friction, warnings)
         xi_factor = gains.ultimate_bound_factor(settings.eta)
         xi_bound = xi_factor  # eq. 22 at kappa_P = 1, the least that eq. 27 lets kappa_P be
     if settings.controller != "classical":

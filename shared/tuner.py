@@ -12,7 +12,12 @@ length with 50 % overlap (31 segments), each mean-removed and Hamming-windowed, 
 batches (4 s at 500 Hz). Why 16: with a constant P the robust torque's high-frequency level still
 drifts with the trajectory (about 7 % over a few seconds on paper-5), and the hysteresis of eq. 31
 parks kappa_C at the band edge it entered from; 4 batches (0.77 of the updates in the band after
-the first entry on paper-5) and 8 (0.79) left too much of the scatter, 16 reach 0.83.
+the first entry on paper-5) and 8 (0.79) left too much of the scatter, 16 reach 0.83. On the
+Panda it does not help as much: there the level of the applied torque (its torque-rate limit
+binds in about a third of the cycles) swings by about +-9 % with the trajectory's period of 15-20
+s, more than the band's +-7 % and too slow for any average of a few seconds, while its small
+tuner_lambda (0.0025) brings it back only slowly (0.46 of the updates in the band after the first
+entry, which comes after about 200 s).
 """
 from __future__ import annotations
 

@@ -60,7 +60,7 @@ def test_a_stored_design_of_an_older_version_is_redesigned_on_restart(tmp_path, 
     store.close()
     old = {**current, "version": DESIGN_VERSION - 1, "digest": "0" * 64,  # the fields version 1 had
            "gains": {k: v for k, v in current["gains"].items() if k not in ("q_diag", "lambda_min_min", "omega_requested")}}
-    del old["warnings"], old["xi_bound"]
+    old.pop("warnings", None), old.pop("xi_bound", None)
     with sqlite3.connect(path) as db:
         db.execute("UPDATE deployments SET design = ? WHERE id = ?", (json.dumps(old), first.id))
     capsys.readouterr()

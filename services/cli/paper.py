@@ -169,6 +169,10 @@ def estimator_lines(estimators: list[tuple[str, str, float, dict]]) -> list[str]
         met = "never entered" if after is None else ("met" if after >= ESTIMATOR_TARGET else "**not met**")
         lines.append(f"| {name} | {psd} | {seconds:g} | {_fmt(after)} | {_fmt(r['psd_in_band_fraction'])} | "
                      f"{_fmt(r['kappa_final'])} | {_fmt(r['rms_error_rad'])} | {met} |")
+    if any(r["psd_in_band_after_entry_fraction"] is None or r["psd_in_band_after_entry_fraction"] < ESTIMATOR_TARGET
+           for _, psd, _, r in estimators if psd == "welch"):
+        lines += ["", "Where \"welch\" misses the target the estimate is calm but the level itself moves: see "
+                      "shared/tuner.py for what was measured."]
     return lines + [""]
 
 
