@@ -20,7 +20,7 @@ them, beside what this machine's bus and one process allow. Every ratio compares
   the same for a zero-work ping-pong of state-sized samples with ``bench.echo`` over a bus of the
   same kind (one 500 Hz period per round trip), for ``--pingpong-s`` s.
 - ``redeploy``: from POST /assemblies to the first TorqueCommand of the new deployment, alternating
-  paper-2 and paper-5 on the lockstep stack (a reconfiguration: the plant reloads); median of
+  paper-2 and paper-5 on a realtime stack at 500 Hz (a reconfiguration: the plant reloads); median of
   ``--redeploys``, with the POST's own answer and the first state of the new deployment as phases.
 - ``transport_floor``: samples of a JointState's size sent at 1 kHz for ``--floor-s`` s to
   ``bench.echo``, a process that sends each one straight back; round trip and the fraction slower than
@@ -272,7 +272,7 @@ def in_process(cycles: int) -> dict:
 
 def redeploy_work(names=("paper-2", "paper-5")) -> dict:
     """The work of one redeployment done in this process, ms per assembly: config_api's (the message
-    read twice: checked, then designed; the hold check; the design) and a receiver's (the message read,
+    read and checked; the hold check; the design on the model read) and a receiver's (the message read,
     the shipped design checked and built, the cycle's side prepared)."""
     out = {}
     for name in names:
@@ -295,7 +295,7 @@ def redeploy_work(names=("paper-2", "paper-5")) -> dict:
     return out
 
 
-def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple[dict, dict]:
+def lockstep(wall_s: float, workdir: Path) -> dict:
     with BenchStack("bench-lockstep", "lockstep", workdir) as s:
         deploy_and_wait(s.api, assembly_body("paper-5", "paper-assemblies"), 60.0, "mrrctl bench loop")
         diagnostics = Latest(s.session, s.keys.diagnostics, Diagnostics)  # its time: the latest state's
@@ -306,8 +306,16 @@ def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple
         time.sleep(wall_s)
         t1, sim1 = time.perf_counter(), diagnostics.last.time
         diagnostics.close()
-        lockstep = {"assembly": "paper-5", "rate_hz": 500.0, "wall_s": t1 - t0, "simulated_s": sim1 - sim0,
-                    "realtime_factor": (sim1 - sim0) / (t1 - t0), "breakdown": s.breakdown()}
+        return {"assembly": "paper-5", "rate_hz": 500.0, "wall_s": t1 - t0, "simulated_s": sim1 - sim0,
+                "realtime_factor": (sim1 - sim0) / (t1 - t0), "breakdown": s.breakdown()}
+
+
+def redeploy(redeploys: int, workdir: Path) -> dict:
+    """POST -> first command of the new deployment on a realtime stack at 500 Hz (a cell runs on the
+    wall clock; a lockstep plant and controller running flat out would take both cores from config_api)."""
+    with BenchStack("bench-redeploy", "realtime", workdir) as s:
+        deploy_and_wait(s.api, assembly_body("paper-5", "paper-assemblies", REALTIME_WATCHDOG_PERIODS), 60.0,
+                        "mrrctl bench loop")
         first_command: dict[str, float] = {}
         first_state: dict[str, float] = {}
 
@@ -321,7 +329,7 @@ def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple
                 s.session.declare_subscriber(s.keys.state, first_of(first_state, JointState)))
         samples, phases = [], []
         for k in range(redeploys):
-            body = assembly_body("paper-2" if k % 2 == 0 else "paper-5", "paper-assemblies")
+            body = assembly_body("paper-2" if k % 2 == 0 else "paper-5", "paper-assemblies", REALTIME_WATCHDOG_PERIODS)
             start = time.perf_counter()
             answer = httpx.post(f"{s.api}/assemblies", json=body, timeout=30.0,
                                 headers=auth_headers()).raise_for_status().json()
@@ -336,10 +344,10 @@ def lockstep_and_redeploy(wall_s: float, redeploys: int, workdir: Path) -> tuple
         for sub in subs:
             sub.undeclare()
     median_phases = {k: float(np.nanmedian([p[k] for p in phases])) for k in phases[0]}
-    return lockstep, {"samples_ms": samples, "median_ms": statistics.median(samples), "max_ms": max(samples),
-                      "median_phases_ms": median_phases,
-                      "what": "POST /assemblies -> first TorqueCommand of the new deployment, paper-2 <-> paper-5; "
-                              "phases: the POST answered (design made, published), the plant's first state of it"}
+    return {"samples_ms": samples, "median_ms": statistics.median(samples), "max_ms": max(samples),
+            "median_phases_ms": median_phases,
+            "what": "POST /assemblies -> first TorqueCommand of the new deployment, paper-2 <-> paper-5 at 500 Hz on "
+                    "the wall clock; phases: the POST answered (design made, published), the plant's first state of it"}
 
 
 class _Echo:
@@ -444,9 +452,10 @@ def run(args) -> dict:
     with tempfile.TemporaryDirectory(prefix="mrrctl-bench-") as tmp:
         rt = realtime(args.duration, Path(tmp))
         colocated = realtime(args.colocated_s, Path(tmp), co_located=True)
-        ls, redeploy = lockstep_and_redeploy(args.lockstep_s, args.redeploys, Path(tmp))
+        ls = lockstep(args.lockstep_s, Path(tmp))
+        redeployed = redeploy(args.redeploys, Path(tmp))
     local = in_process(args.cycles)
-    redeploy["in_process_ms"] = redeploy_work()
+    redeployed["in_process_ms"] = redeploy_work()
     floor = transport_floor(args.floor_s, rt["rt_priority"])
     ls["pingpong_realtime_factor"] = pingpong(args.pingpong_s, rt["rt_priority"])["realtime_factor"]
     controller = rt["breakdown"]["controller"] or {}
@@ -459,7 +468,7 @@ def run(args) -> dict:
         "lockstep": (ls["realtime_factor"], 0.6 * ls["pingpong_realtime_factor"]),  # at least the limit
         "colocated_p99": (colocated["state_to_command_us"]["p99"], 2.0 * local["cycle_us"]["p99"]),
         "colocated_missed": (colocated["missed_outside_stalls_fraction"], 0.001),
-        "redeploy": (redeploy["median_ms"], 250.0),
+        "redeploy": (redeployed["median_ms"], 250.0),
     }
     met = {k: bool(value >= limit if k == "lockstep" else value <= limit) for k, (value, limit) in measured.items()}
     why = {
@@ -478,12 +487,12 @@ def run(args) -> dict:
                          f"{_largest(colocated['breakdown']['controller'], 'p99_us')}",
         "colocated_missed": f"{colocated['missed_outside_stalls']} of {colocated['cycles_outside_stalls']} cycles; "
                             f"plant {_largest(colocated['breakdown']['plant'], 'p99_us')}",
-        "redeploy": f"phases (median ms) {json.dumps({k: round(v) for k, v in redeploy['median_phases_ms'].items()})}"
+        "redeploy": f"phases (median ms) {json.dumps({k: round(v) for k, v in redeployed['median_phases_ms'].items()})}"
                     f"; the same work in one process (ms) "
-                    f"{json.dumps({a: {k: round(v) for k, v in w.items()} for a, w in redeploy['in_process_ms'].items()})}",
+                    f"{json.dumps({a: {k: round(v) for k, v in w.items()} for a, w in redeployed['in_process_ms'].items()})}",
     }
     return {"realtime": rt, "colocated": colocated, "in_process": local, "lockstep": ls,
-            "redeploy_ms": redeploy["median_ms"], "redeploy": redeploy, "transport_floor": floor,
+            "redeploy_ms": redeployed["median_ms"], "redeploy": redeployed, "transport_floor": floor,
             "breakdown": {"controller": controller, "plant": rt["breakdown"]["plant"] or {}},
             "targets": TARGETS, "targets_measured": {k: {"value": v, "limit": lim} for k, (v, lim) in measured.items()},
             "targets_met": met, "held_back_by": {k: why[k] for k, ok in met.items() if not ok},

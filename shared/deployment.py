@@ -51,8 +51,9 @@ class DeploymentSpec:
         return design_digest(self.assembly, self.settings, self.uncertainty)
 
 
-def deployment_spec(msg: DeploymentMsg) -> DeploymentSpec:
-    """Parse and build everything ``msg`` describes; InputError names the deployment and the field."""
+def deployment_spec(msg: DeploymentMsg, like: DeploymentSpec | None = None) -> DeploymentSpec:
+    """Parse and build everything ``msg`` describes; InputError names the deployment and the field.
+    ``like``: a spec already read of the same assembly and uncertainty, whose model is reused."""
     where = f"deployment {msg.id!r}"
     assembly = assembly_from_dict(msg.assembly)
     settings = ControlSettings.from_dict(msg.settings, f"{where} settings")
@@ -60,7 +61,10 @@ def deployment_spec(msg: DeploymentMsg) -> DeploymentSpec:
     if plant is not None and "rate_hz" in msg.plant and plant.rate_hz != settings.rate_hz:
         raise InputError(f"{where} plant.rate_hz", f"{plant.rate_hz} Hz differs from the control rate "
                                                    f"settings.rate_hz = {settings.rate_hz} Hz")
-    model = _with_torque_limits(model_for(assembly, msg.uncertainty), where)
+    if like is not None and like.msg.assembly == msg.assembly and like.uncertainty == msg.uncertainty:
+        model = like.model
+    else:
+        model = _with_torque_limits(model_for(assembly, msg.uncertainty), where)
     if msg.design is not None and not isinstance(msg.design, dict):
         raise InputError(f"{where} design", "must be an object")
     return DeploymentSpec(msg.id, assembly, settings, plant, msg.uncertainty, model, msg.design, msg)
