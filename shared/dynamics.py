@@ -39,6 +39,8 @@ def pinocchio_model(model: RobotModel, inertial: np.ndarray | None = None,
         pm.appendBodyToJoint(jid, link_inertia(inertial[i]), pin.SE3.Identity())
         parent = jid
     pm.addFrame(pin.Frame(TOOL_FRAME, parent, _se3(model.tool_placement), pin.FrameType.OP_FRAME))
+    for name, link, T in model.frames:  # joint i moves link i; link 0 is the base
+        pm.addFrame(pin.Frame(name, link, _se3(T), pin.FrameType.OP_FRAME))
     pm.armature[:] = model.armature.nominal if armature is None else armature
     pm.gravity.linear[:] = model.gravity
     return pm

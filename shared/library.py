@@ -102,6 +102,7 @@ class Body:
     com: Uncertain  # (3,) m, body frame
     inertia: Uncertain  # (3, 3) kg m^2 about the CoM, body axes
     connectors: tuple[Connector, ...] = ()
+    frames: tuple[tuple[str, np.ndarray], ...] = ()  # named frames fixed on the body: (name, pose in the body)
 
 
 @dataclass(frozen=True)

@@ -60,6 +60,7 @@ class RobotModel:
     friction: tuple[FrictionGroup, ...]
     limits: Limits
     total_mass: float  # nominal, all bodies of all modules (fixed ones included)
+    frames: tuple[tuple[str, int, np.ndarray], ...] = ()  # named frames: (name, link (0: base), pose in it)
 
     @property
     def dof(self) -> int:
@@ -226,6 +227,15 @@ def connect_modules(assembly: Assembly, library: ModuleLibrary) -> list[PlacedMo
     return placed
 
 
+def _unique(names: list[str]) -> list[str]:
+    """Names made unique when a module is used more than once: the second ``n`` is ``n_2``."""
+    counts, out = {}, []
+    for n in names:
+        counts[n] = counts.get(n, 0) + 1
+        out.append(n if counts[n] == 1 else f"{n}_{counts[n]}")
+    return out
+
+
 def build_model(assembly: Assembly, library: ModuleLibrary | None = None) -> RobotModel:
     """The robot model of an assembly: exact kinematics, interval dynamics (eq. 5)."""
     if library is None:
@@ -235,6 +245,7 @@ def build_model(assembly: Assembly, library: ModuleLibrary | None = None) -> Rob
     links: list[list] = []  # per link: [(T link->body, body)]
     joints, names, joint_modules, placements = [], [], [], []
     total_mass = 0.0
+    frames: list[tuple[str, int, np.ndarray]] = []
     placed = connect_modules(assembly, library)
     for pm in placed:
         T_body = T_conn @ PROXIMAL @ np.linalg.inv(pm.entry.pose)
@@ -243,6 +254,7 @@ def build_model(assembly: Assembly, library: ModuleLibrary | None = None) -> Rob
                 total_mass += float(item.mass.nominal)
                 if links:
                     links[-1].append((np.linalg.inv(T_link) @ T_body, item))
+                frames += [(name, len(links), np.linalg.inv(T_link) @ T_body @ T) for name, T in item.frames]
             else:  # a joint starts a new link
                 T_joint = T_body @ item.pose_parent
                 placements.append(np.linalg.inv(T_link) @ T_joint)
@@ -257,12 +269,7 @@ def build_model(assembly: Assembly, library: ModuleLibrary | None = None) -> Rob
     if not joints:
         raise InputError("assembly.modules", "the assembly has no joint")
     T_tool = T_conn if placed[-1].distal is not None else T_body
-    # unique joint names when a module is used more than once
-    counts = {}
-    for i, n in enumerate(names):
-        counts[n] = counts.get(n, 0) + 1
-        if counts[n] > 1:
-            names[i] = f"{n}_{counts[n]}"
+    names, frame_names = _unique(names), _unique([f[0] for f in frames])
     nom, box_lo, box_hi = [], [], []
     mass, com, Ic = [], [], []
     for i, placed in enumerate(links):
@@ -299,7 +306,7 @@ def build_model(assembly: Assembly, library: ModuleLibrary | None = None) -> Rob
         com=Uncertain(np.array([c[0] for c in com]), ia.stack([c[1] for c in com])),
         inertia_com=Uncertain(np.array([i[0] for i in Ic]), ia.stack([i[1] for i in Ic])),
         armature=armature, gear_ratio=gear, friction=tuple(groups), limits=limits,
-        total_mass=total_mass)
+        total_mass=total_mass, frames=tuple((n, i, T) for n, (_, i, T) in zip(frame_names, frames)))
 
 
 def model_for(assembly: Assembly, uncertainty: dict | None = None) -> RobotModel:

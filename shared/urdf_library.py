@@ -89,12 +89,14 @@ def _link_params(link: ET.Element, T: np.ndarray) -> np.ndarray:
     return standard_parameters(T @ Ti, m, np.zeros(3), I)
 
 
-def _body(body_id: str, pi: np.ndarray, connectors) -> Body:
+def _body(body_id: str, pi: np.ndarray, connectors, frames: dict) -> Body:
+    """The body ``body_id`` of 10 standard parameters ``pi``, with the named frames on it."""
     m = pi[0]
     c = pi[1:4] / m if m > 0 else np.zeros(3)
     I_o = np.array([[pi[4], pi[5], pi[7]], [pi[5], pi[6], pi[8]], [pi[7], pi[8], pi[9]]])
     I_c = I_o - m * (np.dot(c, c) * np.eye(3) - np.outer(c, c))
-    return Body(body_id, Uncertain.exact(m), Uncertain.exact(c), Uncertain.exact(I_c), tuple(connectors))
+    return Body(body_id, Uncertain.exact(m), Uncertain.exact(c), Uncertain.exact(I_c), tuple(connectors),
+                tuple((name, T) for name, (body, T) in frames.items() if body == body_id))
 
 
 @dataclass(frozen=True, eq=False)
@@ -305,7 +307,8 @@ def parse_urdf(text: str, name: str, locked_joints: dict | None = None,
         Ra = np.eye(4)
         Ra[:3, :3] = _z_to(axis / np.linalg.norm(axis))
         # the module so far ends with a distal connector at this joint's parent-side frame
-        body = _body(body_id, inertials[body_id], proximal_on_body + [Connector(f"{body_id}_distal", T, "m", conn, ())])
+        body = _body(body_id, inertials[body_id], proximal_on_body + [Connector(f"{body_id}_distal", T, "m", conn, ())],
+                     frames)
         modules.append(Module(module_id, module_name, tuple(pending_bodies + [body]), (joint,) if joint else ()))
         module_id, module_name = f"{name}_{jn}", f"{name} {jn}"
         prox_id = f"{module_id}_in"
@@ -316,7 +319,7 @@ def parse_urdf(text: str, name: str, locked_joints: dict | None = None,
         body_id, proximal_on_body = child, []
     if joint is None:
         raise InputError(f"urdf {name!r}", "has no revolute joint on its chain")
-    body = _body(body_id, inertials[body_id], [Connector(f"{body_id}_distal", np.eye(4), "m", conn, ())])
+    body = _body(body_id, inertials[body_id], [Connector(f"{body_id}_distal", np.eye(4), "m", conn, ())], frames)
     modules.append(Module(module_id, module_name, tuple(pending_bodies + [body]), (joint,)))
     flange = Body(f"{name}_flange", Uncertain.exact(0.0), Uncertain.exact(np.zeros(3)),
                   Uncertain.exact(np.zeros((3, 3))),

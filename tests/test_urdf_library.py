@@ -12,7 +12,7 @@ from shared.assembly import assembly_from_dict, load_assembly
 from shared.dynamics import pinocchio_model
 from shared.errors import InputError
 from shared.model import build_model, friction_torque
-from shared.urdf import urdf_string
+from shared.urdf import load_urdf, urdf_string
 from shared.urdf_library import parse_urdf
 
 warnings.filterwarnings("ignore", message=".*triangle inequality.*")
@@ -217,15 +217,10 @@ def _matches_pinocchio(text, folder, locked, frames=(), seed=0):
                                             "modules": [m.id for m in chain.modules]}))
     reference = _reference(text, locked, model.gravity)
     assert model.joint_names == tuple(reference.names[1:])
-    ours = pinocchio_model(model)
-    pose_child = {j.child: j.pose_child for m in chain.modules for j in m.joints}
-    joint_of = {body: ours.getJointId(j.id) for m in chain.modules for j in m.joints for body in [j.child]}
-    for name in frames:
-        body, T = chain.frames[name]
-        placement = pose_child.get(body, np.eye(4)) @ T
-        ours.addFrame(pin.Frame(name, joint_of.get(body, 0), pin.SE3(placement[:3, :3], placement[:3, 3]),
-                                pin.FrameType.OP_FRAME))
-    do, dr = ours.createData(), reference.createData()
+    # the named frames are carried into the model, its Pinocchio model and its URDF export
+    assert sorted(f[0] for f in model.frames) == sorted(chain.frames) and set(frames) <= set(chain.frames)
+    ours, exported = pinocchio_model(model), load_urdf(urdf_string(model))
+    do, dr, de = ours.createData(), reference.createData(), exported.createData()
     rng = np.random.default_rng(seed)
     for _ in range(30):
         q = rng.uniform(-2, 2, model.dof)
@@ -237,9 +232,11 @@ def _matches_pinocchio(text, folder, locked, frames=(), seed=0):
         np.testing.assert_allclose(pin.rnea(ours, do, q, v, a), pin.rnea(reference, dr, qr, v, a), rtol=0, atol=1e-10)
         pin.framesForwardKinematics(ours, do, q)
         pin.framesForwardKinematics(reference, dr, qr)
+        pin.framesForwardKinematics(exported, de, q)
         for name in frames:
-            np.testing.assert_allclose(do.oMf[ours.getFrameId(name)].homogeneous,
-                                       dr.oMf[reference.getFrameId(name)].homogeneous, rtol=0, atol=1e-10)
+            expected = dr.oMf[reference.getFrameId(name)].homogeneous
+            np.testing.assert_allclose(do.oMf[ours.getFrameId(name)].homogeneous, expected, rtol=0, atol=1e-10)
+            np.testing.assert_allclose(de.oMf[exported.getFrameId(name)].homogeneous, expected, rtol=0, atol=1e-10)
     return model, chain
 
 
