@@ -3,7 +3,8 @@ true robots drawn from the interval box (vertices and random points of the model
 armature and friction boxes), their model-mismatch torque w_ID = tau(q, qd, y; Delta) -
 tau(q, qd, y; Delta_0) - d by Pinocchio's rnea of each drawn robot minus the nominal, at the (q, qd,
 y) the robust controller was called with in the run. The controller's rho must cover |w_ID| per
-joint (eq. 13) and its kappa_eff must be at least 1 + max ||w_ID|| (eq. 27); and the bounds must be
+joint (eq. 13) and its kappa_eff must be at least 1 + max ||w_ID|| and 1 + the norm of the per-joint
+worst |w_ID| (eq. 27); and the bounds must be
 tight: the largest |w_ID| over the draws reaches a stated share of rho per joint (a bound ten times
 too wide fails), for the exact hull and for IANEA (whose own box is the physical one, eq. 5)."""
 from __future__ import annotations
@@ -26,26 +27,28 @@ from test_bounds import physical_draws
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")
 
-ASSEMBLY = "paper-3"
 SECONDS = 2.0
 EVERY = 20  # every 20th logged state (50 of the 1000)
 DRAWS = 48  # random robots: half at random vertices, half at random points of the box
-# the largest |w_ID| of the draws reaches at least this share of rho on every joint: the exact hull
-# is attained (by the worst vertex, 1.0 to rounding); IANEA against random physical draws (half at
-# vertices) reaches 0.32-0.45 on paper-3 at these states, a bound ten times too wide less than 0.05
-EXACT_SHARE = 0.99
-IANEA_SHARE = 0.2
+# the largest |w_ID| of the draws reaches at least this share of rho on every joint. The exact hull
+# is attained by the worst vertex (1.0 to rounding) where the friction is viscous-Coulomb (paper-3);
+# the Panda's sigmoid friction is bounded by its mean value, reached to 0.84-0.98. IANEA against
+# random physical draws (half at vertices) reaches 0.32-0.45 on paper-3 and 0.12-0.73 on the Panda at
+# these states; a bound ten times too wide stays below a tenth of that.
+EXACT_SHARE = {"paper-3": 0.99, "panda": 0.8}
+IANEA_SHARE = {"paper-3": 0.2, "panda": 0.08}
 
 
-@pytest.fixture(scope="module")
-def logged():
-    """The model, the settings, the robust controller's (q, qd, y, rho) of every cycle of a paper-3
-    run with a disturbance bound, and the run's result."""
+@pytest.fixture(scope="module", params=sorted(EXACT_SHARE))
+def logged(request):
+    """The model, the settings, the robust controller's (q, qd, y, rho) of every cycle of a run with
+    a disturbance bound (paper-3, whose n0 smooths the Coulomb friction, and the Panda, whose rho is
+    the bound's own: there the floor of eq. 27 is close to 1 + the reference), and the run's result."""
     scenario = load_scenario("paper-assemblies")
     # kappa_C starts at 1: the floor 1 + ||rho|| of eq. 27 is what kappa_eff is at first
     settings = replace(scenario.control, disturbance_bound=0.2, mc_samples=200, kappa_init=1.0,
                        allow_kappa_over_cap=True)
-    assembly = load_assembly(ASSEMBLY)
+    assembly = load_assembly(request.param)
     model = build_model(assembly)
     calls = {}
     real = bounds.ExactHull.nominal_and_rho
@@ -66,10 +69,17 @@ def logged():
     return model, settings, states, result
 
 
-def _w_id(model, robots, pm0, q, qd, y, d_max):
+def _w_id(model, robots, pm0, q, qd, y, d_max, smoothing=None):
     """(draws, n) |w_ID| of the drawn robots (Pinocchio model, friction parameters, the true velocity
-    their friction sees), the disturbance at its worst (|d_i| = d_max, against w)."""
+    their friction sees), the disturbance at its worst (|d_i| = d_max, against w); against the model's
+    nominal, or (``smoothing``, rad/s) against the controller's n0, whose Coulomb term is
+    f_c tanh(qd / smoothing) instead of f_c sign(qd)."""
     tau0 = pin.rnea(pm0, pm0.createData(), q, qd, y) + friction_torque(model, qd)
+    if smoothing is not None:
+        for g in model.friction:
+            if g.kind == "viscous_coulomb":
+                f_c = g.params.nominal[:, 1]
+                tau0[g.joints] += f_c * (np.tanh(qd[g.joints] / smoothing) - np.sign(qd[g.joints]))
     mismatch = np.array([pin.rnea(pm, pm.createData(), q, qd, y) + friction_torque(model, qd_true, f) - tau0
                          for pm, f, qd_true in robots])
     return np.abs(mismatch) + d_max
@@ -147,13 +157,18 @@ def test_rho_and_kappa_eff_cover_w_id_of_drawn_robots_at_the_logged_states(logge
     for k in range(0, len(states), EVERY):
         q, qd, y, rho = states[k]
         robots = _box_draws(model, rng, qd) + _worst_vertices(model, q, qd, y, delta)
-        w = _w_id(model, robots, pm0, q, qd, y, d_max)
-        worst = w.max(axis=0)
+        worst = _w_id(model, robots, pm0, q, qd, y, d_max).max(axis=0)
         assert np.all(worst <= rho * (1 + 1e-9) + 1e-9), (k, worst - rho)  # eq. 13, per joint
-        assert result.kappa_eff[k] >= 1.0 + np.linalg.norm(w, axis=1).max(), k  # eq. 27 against the reference
+        # eq. 27 against the reference, w_ID relative to the controller's own n0: kappa_eff >= 1 + ||w_ID||
+        # for every drawn robot, and >= 1 + the norm of the per-joint worst (the smallest rho the draws
+        # allow), which a floor below 1 + ||rho|| fails
+        w = _w_id(model, robots, pm0, q, qd, y, d_max, settings.friction_smoothing)
+        assert result.kappa_eff[k] >= 1.0 + np.linalg.norm(w, axis=1).max(), k
+        floor_k = 1.0 + np.linalg.norm(w.max(axis=0))
+        assert result.kappa_eff[k] >= floor_k * (1 - 1e-9), (k, result.kappa_eff[k], floor_k)
         share = np.maximum(share, (worst - d_max) / (rho - d_max))
     print(f"exact hull: largest |w_ID| / rho per joint (disturbance off) {np.round(share, 3)}")
-    assert np.all(share >= EXACT_SHARE), share
+    assert np.all(share >= EXACT_SHARE[model.name]), share
 
 
 def test_ianea_is_tight_against_physical_draws_at_the_logged_states(logged):
@@ -172,4 +187,4 @@ def test_ianea_is_tight_against_physical_draws_at_the_logged_states(logged):
         assert np.all(worst <= rho * (1 + 1e-9) + 1e-9), (k, worst - rho)
         share = np.maximum(share, (worst - d_max) / (rho - d_max))
     print(f"IANEA: largest |w_ID| / rho per joint (disturbance off) {np.round(share, 3)}")
-    assert np.all(share >= IANEA_SHARE), share
+    assert np.all(share >= IANEA_SHARE[model.name]), share
