@@ -17,7 +17,7 @@ run: venv
 	$(BIN)/mrrctl up
 
 test: venv
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -p randomly  # random order (pytest-randomly; the seed is printed)
 
 bench: venv
 	$(BIN)/mrrctl bench control --json

@@ -21,14 +21,14 @@ import zenoh
 from services.bus import close_session, load_config, open_session, wait_alive
 from services.cli.up import COMPOSE_FILE as COMPOSE
 from services.cli.up import stack_services
-from services.compose import Stack, free_port
+from services.compose import Stack, StackError, free_port
 from shared.assembly import load_assembly
 from shared.messages import DeploymentMsg
 from shared.simulation import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV plant and control settings
-__all__ = ["COMPOSE", "ROOT", "PrivateBus", "anchored_session", "ServiceProcesses", "free_port", "gone", "running_config_api", "SCENARIO", "scenario_deployment", "service_processes", "shipped_stack", "stop_and_check",
+__all__ = ["COMPOSE", "ROOT", "PrivateBus", "anchored_session", "ServiceProcesses", "free_port", "gone", "running_config_api", "SCENARIO", "scenario_deployment", "service_processes", "shipped_stack", "started_stack", "stop_and_check",
            "wait_gone"]
 
 
@@ -106,6 +106,28 @@ def shipped_stack(bus: PrivateBus, robot: str, db: Path, api_port: int, only: tu
     stack = Stack(services, env=bus.env, out=out, colour=False,
                   liveliness=lambda key: wait_alive(bus.session, key, 0.0))
     return stack, out
+
+
+BIND_ATTEMPTS = 5
+
+
+def started_stack(bus: PrivateBus, robot: str, db: Path, only: tuple[str, ...] | None = None,
+                  clock: str = "lockstep") -> tuple[Stack, io.StringIO, int]:
+    """``shipped_stack`` on a free API port, started; (stack, output, API port). If config_api lost
+    its port to another process between free_port() and its bind (uvicorn: "address already in use"),
+    the stack is stopped and started again on another port."""
+    for _ in range(BIND_ATTEMPTS):
+        port = free_port()
+        stack, out = shipped_stack(bus, robot, db, port, only, clock)
+        try:
+            stack.start()
+        except BaseException as e:
+            stack.stop()
+            if not (isinstance(e, StackError) and "address already in use" in out.getvalue()):
+                raise
+            continue
+        return stack, out, port
+    raise AssertionError(f"no free API port in {BIND_ATTEMPTS} attempts")
 
 
 class ServiceProcesses:
@@ -195,15 +217,14 @@ def running_config_api(robot: str, db: Path, tokens: str):
     """config_api alone (the shipped compose entry) on a private bus with these token-file lines:
     yields its URL and its log; it is stopped and checked gone afterwards."""
     bus = PrivateBus()
-    bus.write_tokens(tokens)
-    port = free_port()
-    stack, out = shipped_stack(bus, robot, db, port, only=("config_api",))
-    pids = []
     try:
-        stack.start()
-        pids += stack.pids
-        yield f"http://127.0.0.1:{port}", out
+        bus.write_tokens(tokens)
+        stack, out, port = started_stack(bus, robot, db, only=("config_api",))
+        pids = stack.pids
+        try:
+            yield f"http://127.0.0.1:{port}", out
+        finally:
+            stack.stop()
+            assert wait_gone(pids), out.getvalue()
     finally:
-        stack.stop()
         bus.close()
-        assert wait_gone(pids), out.getvalue()

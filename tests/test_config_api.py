@@ -24,7 +24,7 @@ from shared.control import ControlSettings, Gains, make_deployment
 from shared.deployment import build_deployment, deployment_spec
 from shared.keys import robot_keys
 from shared.messages import DeploymentMsg, decode, encode
-from stacks import ROOT, PrivateBus, free_port, shipped_stack, wait_gone
+from stacks import ROOT, PrivateBus, started_stack, wait_gone
 
 ROBOT = "api-test"
 IMPROV = json.loads((ROOT / "deploy" / "libraries" / "improv" / "modules.json").read_text())["modules"]
@@ -95,11 +95,9 @@ def test_store_keeps_the_design_and_lists_leave_it_out(tmp_path):
 def api(tmp_path_factory):
     bus = PrivateBus()
     db = tmp_path_factory.mktemp("api") / "api.sqlite3"
-    port = free_port()
-    stack, out = shipped_stack(bus, ROBOT, db, port, only=("config_api",))
+    stack, out, port = started_stack(bus, ROBOT, db, only=("config_api",))
     pids = []
     try:
-        stack.start()
         pids += stack.pids
         yield {"url": f"http://127.0.0.1:{port}", "bus": bus, "db": db, "stack": stack, "pids": pids}
     finally:

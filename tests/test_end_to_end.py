@@ -24,7 +24,7 @@ from shared.messages import Diagnostics, JointState
 from shared.model import build_model
 from shared.motion import named_trajectory, scenario_trajectories
 from shared.simulation import load_scenario, run
-from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, shipped_stack, wait_gone
+from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, started_stack, wait_gone
 from waiting import Recorder, wait_for
 
 ROBOT = "e2e"
@@ -41,12 +41,10 @@ def first(collector: Recorder, predicate, timeout_s: float, start: int = 0):
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
     bus = PrivateBus()
-    port = free_port()
-    stack, out = shipped_stack(bus, ROBOT, tmp_path_factory.mktemp("e2e") / "e2e.sqlite3", port)
+    stack, out, port = started_stack(bus, ROBOT, tmp_path_factory.mktemp("e2e") / "e2e.sqlite3")
     keys = robot_keys(ROBOT)
     diagnostics, states, pids = Recorder(bus.session, keys.diagnostics, Diagnostics), None, []
     try:
-        stack.start()
         pids += stack.pids
         states = Recorder(bus.session, keys.state, JointState)
         yield {"api": f"http://127.0.0.1:{port}", "bus": bus, "out": out, "diagnostics": diagnostics,

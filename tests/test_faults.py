@@ -109,7 +109,7 @@ def test_plant_killed_then_restarted(stack, probe):
         assert watchdog <= detection + REPORT_SLACK_S and detection <= limit, (detection, limit)
         # no command while the plant is gone
         silent_from = first_fault + 0.01
-        time.sleep(0.3)  # on purpose: 0.3 s without a plant
+        wait_for(lambda: diags.timed()[-1][0] > silent_from + 0.3, "0.3 s of diagnostics without a plant")
         assert not [t for t, _ in commands.timed() if t > silent_from]
         assert diags.last().mode == "fault" and diags.last().cycles == fault.cycles
 

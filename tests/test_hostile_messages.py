@@ -228,12 +228,13 @@ def test_services_survive_a_garbage_flood_and_keep_control(stack):
 
     flooder = threading.Thread(target=flood)
     flooder.start()
-    try:
-        time.sleep(3.0)
+    try:  # the flood lasts until the controller has run 1000 cycles (2 s) under it
+        during = wait_for(lambda: rounds[0] > 50 and diags.last(lambda d: d.cycles > before.cycles + 1000),
+                          "control under the flood")
     finally:
         stop.set()
         flooder.join()
-    after = wait_for(lambda: diags.last(lambda d: d.cycles > before.cycles + 1000), "control during and after")
+    after = wait_for(lambda: diags.last(lambda d: d.cycles > during.cycles + 250), "control after the flood")
     assert rounds[0] > 50
     for name, procs in stack.procs.items():
         assert all(p.poll() is None for p in procs), f"{name} died under the flood"

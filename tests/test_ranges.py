@@ -21,7 +21,7 @@ from shared.keys import robot_keys
 from shared.messages import Diagnostics, JointState, TrajectoryRequest, decode, encode
 from shared.plant_spec import PlantSpec
 from shared.ranges import CONTROL_RANGES, PLANT_RANGES, TRAJECTORY_RANGES, Range
-from stacks import ROOT, PrivateBus, free_port, scenario_deployment, service_processes, shipped_stack, wait_gone
+from stacks import ROOT, PrivateBus, scenario_deployment, service_processes, started_stack, wait_gone
 from waiting import Recorder, wait_for
 
 PROPERTIES = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
@@ -131,13 +131,12 @@ PAPER_2 = json.loads((ROOT / "deploy" / "assemblies" / "paper-2.json").read_text
 @pytest.fixture(scope="module")
 def api(tmp_path_factory):
     bus_ = PrivateBus()
-    db, port = tmp_path_factory.mktemp("ranges") / "ranges.sqlite3", free_port()
-    stack, out = shipped_stack(bus_, "ranges", db, port, only=("config_api",))
+    db = tmp_path_factory.mktemp("ranges") / "ranges.sqlite3"
+    stack, out, port = started_stack(bus_, "ranges", db, only=("config_api",))
     published: queue.Queue = queue.Queue()
     sub = bus_.session.declare_subscriber(robot_keys("ranges").deployment, lambda s: published.put(s))
     pids = []
     try:
-        stack.start()
         pids += stack.pids
         yield {"url": f"http://127.0.0.1:{port}", "published": published}
     finally:
