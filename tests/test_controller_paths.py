@@ -139,12 +139,20 @@ def test_the_watchdog_pauses_while_another_robot_is_built(rig, monkeypatch):
         assert release.wait(30)
         return real_build(spec)
     monkeypatch.setattr(host, "build_deployment", slow_build)
+    looked, check = [], rig.service.cycle.check_watchdog
+
+    def check_and_note(now):  # the times the watchdog thread looked at
+        result = check(now)
+        looked.append(now)
+        return result
+    monkeypatch.setattr(rig.service.cycle, "check_watchdog", check_and_note)
     builder = threading.Thread(target=rig.service.build, args=(encode(scenario_deployment("dep-b", "paper-2", FAST)),))
     builder.start()
     try:
         assert started.wait(30)
         rig.answered()  # the cycle has taken the announcement (the inbox is applied at each cycle)
-        time.sleep(3 * TIMEOUT_S)  # on purpose: three watchdog times without a state
+        quiet_from = rig.put_at  # no state from here on
+        wait_for(lambda: looked and looked[-1] > quiet_from + 3 * TIMEOUT_S, "the watchdog looking 3 watchdog times on")
         assert rig.service.cycle.trips == 0 and rig.service.cycle.mode == "hold"
     finally:
         release.set()
