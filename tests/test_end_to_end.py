@@ -66,15 +66,28 @@ def deploy(system, name: str) -> dict:
     return deploy_and_wait(system["api"], body, 60.0, "test")
 
 
+def controlling(system, deployment_id: str, timeout_s: float) -> bool:
+    """Whether diagnostics of ``deployment_id`` arrive within ``timeout_s`` from now showing its loop
+    running (not in fault: the plant may have gone to its safe state in a stall of a loaded machine,
+    which only a fresh deployment or a resume leaves)."""
+    diagnostics, mark = system["diagnostics"], len(system["diagnostics"].items)
+    try:
+        first(diagnostics, lambda d: d.deployment_id == deployment_id and d.dof == 6 and d.mode != "fault",
+              timeout_s, mark)
+    except AssertionError:
+        return False
+    return True
+
+
 @pytest.fixture
 def deployed(system) -> dict:
-    """The system running a 6-joint robot: the active deployment (paper-5 deployed if none is, so
-    that a test runs alone and in any order)."""
+    """The system controlling a 6-joint robot: the active deployment (paper-5 deployed if none is, or
+    if its loop does not run, so that a test runs alone and in any order)."""
     active = httpx.get(f"{system['api']}/deployment").json()["active"]
-    if active is None:
+    if active is None or not controlling(system, active["id"], 5.0):
         deploy(system, "paper-5")
         active = httpx.get(f"{system['api']}/deployment").json()["active"]
-    first(system["diagnostics"], lambda d: d.deployment_id == active["id"] and d.dof == 6, 60.0)
+    assert controlling(system, active["id"], 60.0), active
     return active
 
 
