@@ -20,7 +20,7 @@ from shared.assembly import load_assembly
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode
 from shared.model import build_model
-from stacks import ROOT, STALL_TOLERANT, scenario_deployment, service_processes
+from stacks import ROOT, STALL_TOLERANT, anchored_session, scenario_deployment, service_processes
 from waiting import Collector, Recorder, wait_for
 
 RATE_HZ = 500.0  # the paper's rate (and the default)
@@ -205,7 +205,7 @@ def test_failed_build_keeps_the_previous_deployment():
     """The controller keeps running the old deployment when the new one's build raises half-way
     (the model builds, the controller design refuses) or its data is bad: a real ControllerService on a
     real bus, with this test as the plant."""
-    session = bus.open_session(port=free_port())
+    session, _ = anchored_session()  # holds its private port (no other test run shares it)
     keys = robot_keys("f-build")
     loop = ControllerService(session, "f-build", "lockstep")
     n = build_model(load_assembly(ASSEMBLY)).dof
@@ -242,7 +242,7 @@ def test_failed_build_keeps_the_previous_deployment():
 def test_after_a_stall_the_controller_answers_the_newest_state_only():
     """States that queued while the cycle was held up are not worked through: the newest valid
     one is answered, the older ones are counted as skipped and the invalid one as invalid."""
-    session = bus.open_session(port=free_port())
+    session, _ = anchored_session()  # holds its private port (no other test run shares it)
     keys = robot_keys("f-stall")
     loop = ControllerService(session, "f-stall", "lockstep")
     n = build_model(load_assembly(ASSEMBLY)).dof
