@@ -87,10 +87,17 @@ def test_tracks_the_paper_trajectory_and_publishes_on_the_usual_keys(system):
     assert len({c.seq for c in commands} - states) <= 0.01 * len(commands)
     for c in commands:
         assert c.tau.shape == (6,) and np.all(np.isfinite(c.tau)) and np.all(np.abs(c.tau) <= _limits_by_dof[6])
-    assert system["diagnostics"].last().dropped.get("dof", 0) == 0
+    # no state of another joint count while tracking (a switch from another robot may drop a few of its last)
+    tracking = _first_of(system["diagnostics"], dep, "trajectory").dropped.get("dof", 0)
+    assert system["diagnostics"].last(lambda d: d.deployment_id == dep).dropped.get("dof", 0) == tracking
 
 
 def test_redeploy_and_trajectory_requests_over_the_bus(system):
+    active = httpx.get(f"{system['api']}/deployment").json()["active"]  # (what another test left, if any)
+    if active is None or active["assembly_name"] != "paper-5":
+        active = {"id": _deploy(system, "paper-5")["id"]}
+    httpx.post(f"{system['api']}/trajectory", json={"kind": "named", "name": "paper"}).raise_for_status()
+    _diagnostics(system, active["id"], "trajectory")
     dep = _deploy(system, "paper-1")["id"]  # another robot: the plant rebuilds, the cycle switches
     first = _diagnostics(system, dep)
     assert first.dof == 4
