@@ -18,7 +18,7 @@ from pathlib import Path
 
 import zenoh
 
-from services.bus import close_session, load_config, open_session, wait_alive
+from services.bus import close_session, load_config, wait_alive
 from services.cli.up import COMPOSE_FILE as COMPOSE
 from services.cli.up import stack_services
 from services.compose import Stack, StackError, free_port
