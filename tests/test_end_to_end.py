@@ -24,7 +24,7 @@ from shared.messages import Diagnostics, JointState
 from shared.model import build_model
 from shared.motion import named_trajectory, scenario_trajectories
 from shared.simulation import load_scenario, run
-from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, shipped_stack, wait_gone
+from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, started_stack, wait_gone
 from waiting import Recorder, wait_for
 
 ROBOT = "e2e"
@@ -41,12 +41,10 @@ def first(collector: Recorder, predicate, timeout_s: float, start: int = 0):
 @pytest.fixture(scope="module")
 def system(tmp_path_factory):
     bus = PrivateBus()
-    port = free_port()
-    stack, out = shipped_stack(bus, ROBOT, tmp_path_factory.mktemp("e2e") / "e2e.sqlite3", port)
+    stack, out, port = started_stack(bus, ROBOT, tmp_path_factory.mktemp("e2e") / "e2e.sqlite3")
     keys = robot_keys(ROBOT)
     diagnostics, states, pids = Recorder(bus.session, keys.diagnostics, Diagnostics), None, []
     try:
-        stack.start()
         pids += stack.pids
         states = Recorder(bus.session, keys.state, JointState)
         yield {"api": f"http://127.0.0.1:{port}", "bus": bus, "out": out, "diagnostics": diagnostics,
@@ -68,15 +66,28 @@ def deploy(system, name: str) -> dict:
     return deploy_and_wait(system["api"], body, 60.0, "test")
 
 
+def controlling(system, deployment_id: str, timeout_s: float) -> bool:
+    """Whether diagnostics of ``deployment_id`` arrive within ``timeout_s`` from now showing its loop
+    running (not in fault: the plant may have gone to its safe state in a stall of a loaded machine,
+    which only a fresh deployment or a resume leaves)."""
+    diagnostics, mark = system["diagnostics"], len(system["diagnostics"].items)
+    try:
+        first(diagnostics, lambda d: d.deployment_id == deployment_id and d.dof == 6 and d.mode != "fault",
+              timeout_s, mark)
+    except AssertionError:
+        return False
+    return True
+
+
 @pytest.fixture
 def deployed(system) -> dict:
-    """The system running a 6-joint robot: the active deployment (paper-5 deployed if none is, so
-    that a test runs alone and in any order)."""
+    """The system controlling a 6-joint robot: the active deployment (paper-5 deployed if none is, or
+    if its loop does not run, so that a test runs alone and in any order)."""
     active = httpx.get(f"{system['api']}/deployment").json()["active"]
-    if active is None:
+    if active is None or not controlling(system, active["id"], 5.0):
         deploy(system, "paper-5")
         active = httpx.get(f"{system['api']}/deployment").json()["active"]
-    first(system["diagnostics"], lambda d: d.deployment_id == active["id"] and d.dof == 6, 60.0)
+    assert controlling(system, active["id"], 60.0), active
     return active
 
 
