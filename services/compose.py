@@ -33,6 +33,7 @@ output lines, supervises them, and stops them in reverse order.
 from __future__ import annotations
 
 import os
+import random
 import re
 import signal
 import socket
@@ -277,9 +278,36 @@ def realtime_threads(priority: int):
             os.sched_setscheduler(0, *before)
 
 
+_handed_out: set[int] = set()  # free_port's answers in this process
+
+
+def _ephemeral_low() -> int:
+    """The lowest port of the kernel's ephemeral range (Linux; the IANA 49152 elsewhere)."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 49152
+
+
 def free_port() -> int:
-    """A TCP port free on the loopback now: for stacks run side by side (tests, benchmarks)."""
-    with socket.socket() as s:
+    """A TCP port free on the loopback now, for stacks run side by side (tests, benchmarks): drawn
+    below the kernel's ephemeral range, so that no outgoing connection (a Zenoh session's) and no
+    port-0 bind takes it before its service binds it, and never the same twice in a process."""
+    high = _ephemeral_low()
+    low = max(1024, high - 16384)
+    rng = random.SystemRandom()
+    for _ in range(100 if high - low >= 1024 else 0):
+        port = rng.randrange(low, high)
+        if port in _handed_out:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _handed_out.add(port)
+        return port
+    with socket.socket() as s:  # no room below the ephemeral range: the kernel's choice
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 

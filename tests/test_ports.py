@@ -55,3 +55,15 @@ def test_config_api_is_started_again_on_another_port_when_its_first_is_taken(tmp
                 assert wait_gone(pids), out.getvalue()
     finally:
         bus.close()
+
+
+def test_free_ports_lie_below_the_ephemeral_range_and_never_repeat():
+    """Outgoing connections and port-0 binds take ephemeral ports: a port from below that range cannot
+    be taken by one of those between free_port() and the service's bind."""
+    from services import compose
+    ports = [compose.free_port() for _ in range(300)]
+    assert len(set(ports)) == len(ports)
+    assert all(1024 <= p < compose._ephemeral_low() for p in ports)
+    for port in ports[:20]:  # free now
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", port))

@@ -22,7 +22,7 @@ from services.bus import open_session
 from services.cli import main
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand, encode
+from shared.messages import Diagnostics, JointState, TorqueCommand, decode, encode
 from shared.deployment import deployment_spec, local_spec
 from shared.live_view import TRANSFORMS
 from shared.plant import Plant
@@ -30,7 +30,7 @@ from shared.recording import RUN_GAP_S, Recorder, record_run
 from shared.simulation import load_scenario, run_scenario
 from stacks import free_port, scenario_deployment
 from test_view import protobuf_class, urdf_tool_pose, world_poses
-from waiting import wait_for
+from waiting import Collector, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -140,11 +140,22 @@ def test_mrrctl_record_writes_what_the_bus_carried(tmp_path):
         keys = robot_keys("rec1")
         pubs = _publishers(session, keys)
         wait_for(lambda: all(p.matching_status.matching for p in pubs.values()), timeout_s=20.0)
+        # a controller's view of the states: a second session's subscriber, known to this session once
+        # a query reaches the queryable it declared after the subscriber
+        observer = open_session(port=port)
+        arrived = Collector(observer, keys.state, lambda data: decode(data, JointState))
+        probe = observer.declare_queryable(f"{keys.state}/probe", lambda query: query.reply(query.key_expr, b""))
+        wait_for(lambda: any(r.ok is not None for r in session.get(f"{keys.state}/probe", timeout=1.0)),
+                 "the observer's subscriber known to this session")
         before = time.time()
         pubs["state"].put(msgpack.packb({"v": 1, "type": "joint_state", "seq": 1}))  # invalid: not recorded
         for k in range(1, states + 1):
             pubs["state"].put(encode(JointState(k, 0.002 * k, np.array([0.01 * k, 0.3]), np.array([0.5, 0.0]), "d1")))
-        time.sleep(0.2)  # as a controller does, answer each state after it arrived (keys are not ordered)
+        # as a controller does, answer each state after it arrived (keys are not ordered)
+        wait_for(lambda: len(arrived.items) >= states, "the states over the bus")
+        arrived.close()
+        probe.undeclare()
+        observer.close()
         for k in range(1, states + 1):
             pubs["command"].put(encode(TorqueCommand(k, np.array([1.0 + k, -2.0]), "d1")))
         for k in range(3):

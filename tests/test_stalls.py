@@ -9,16 +9,22 @@ from bench.stalls import StallProbe
 from waiting import wait_for
 
 
-def _threads(pid: int) -> int:
-    with open(f"/proc/{pid}/status") as f:
-        return next(int(line.split()[1]) for line in f if line.startswith("Threads:"))
+def _looping(pid: int, sleeps: int = 5) -> int:
+    """The probe's threads but its main one that have slept (a voluntary context switch each) at
+    least ``sleeps`` times."""
+    looping = 0
+    for task in (t for t in os.listdir(f"/proc/{pid}/task") if int(t) != pid):
+        with open(f"/proc/{pid}/task/{task}/status") as f:
+            switches = next(int(line.split()[1]) for line in f if line.startswith("voluntary_ctxt_switches:"))
+        looping += switches >= sleeps
+    return looping
 
 
 def test_a_stopped_probe_records_the_stall_and_when_it_ended():
     probe = StallProbe(rt_priority=0, threshold_s=0.05)
     watchers = len(os.sched_getaffinity(0))  # one per CPU, beside the main thread
-    wait_for(lambda: _threads(probe.pid) > watchers, "the probe's threads started")
-    time.sleep(0.5)  # and in their loops (nothing shows it from outside): on purpose, as a machine stall
+    # its watchers (one per CPU) in their 5 ms sleep loops
+    wait_for(lambda: _looping(probe.pid) >= watchers, "the probe's watchers looping")
     os.kill(probe.pid, signal.SIGSTOP)
     time.sleep(0.3)  # on purpose: the stall
     os.kill(probe.pid, signal.SIGCONT)
