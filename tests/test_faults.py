@@ -140,11 +140,16 @@ def test_controller_killed_plant_stops_safely_and_resumes(stack):
         stack.kill(controller)
         safe = wait_for(lambda: states.last(lambda s: s.status == "safe_stop"), "the plant's safe stop")
         snapshot = states.timed()
-        last_command = max(c.seq for _, c in commands.timed() if c.deployment_id == "dep-c")
+        last_at, last_command = max((t, c.seq) for t, c in commands.timed() if c.deployment_id == "dep-c")
         first_safe_t, first_safe = next((t, s) for t, s in snapshot if s.status == "safe_stop")
-        # the stale command was applied for at most 20 control periods (the state after them is safe)
-        print(f"safe stop {first_safe.seq - last_command} periods after the last command")
-        assert first_safe.seq - last_command <= PLANT_WATCHDOG_PERIODS + 1, (first_safe.seq, last_command)
+        # the stale command was applied for at most 20 control periods after it arrived (the state after
+        # them is safe); it may have arrived a period or two after its state, so count from the newest
+        # state seen before it arrived
+        arrived_after = max([s.seq for t, s in snapshot if t <= last_at] + [last_command])
+        print(f"safe stop {first_safe.seq - last_command} periods after the last command's state, "
+              f"{first_safe.seq - arrived_after} after its arrival")
+        assert first_safe.seq - arrived_after <= PLANT_WATCHDOG_PERIODS + 1, (first_safe.seq, last_command,
+                                                                             arrived_after)
         assert all(s.status == "ok" for _, s in snapshot if last_command < s.seq < first_safe.seq)
         assert safe.deployment_id == ""  # a safe plant serves no deployment
         # braking: the joints come to rest (measured qd noise sigma = 0.03 rad/s)

@@ -20,6 +20,7 @@ from shared.errors import InputError
 
 DEFAULT_API = "http://127.0.0.1:8000"
 FINAL = ("active", "failed", "superseded")
+CONNECT_WAIT_S = 10.0  # a refused connection is retried this long (a config_api starting up)
 
 
 class DeployFailed(RuntimeError):
@@ -45,8 +46,16 @@ def deploy_and_wait(api: str, body: dict, timeout_s: float, requested_by: str,
     DeployFailed if the token is refused (401), the deployment fails, is overtaken, is not active in
     time or ``cancel`` is set."""
     headers = {"X-Requested-By": requested_by, **auth_headers()}
+    connect_until = time.monotonic() + min(timeout_s, CONNECT_WAIT_S)
     with httpx.Client(base_url=api, timeout=30.0, headers=headers) as client:
-        answer = client.post("/assemblies", json=body)
+        while True:  # a config_api just started is on the bus before it listens: refused means not sent
+            try:
+                answer = client.post("/assemblies", json=body)
+                break
+            except httpx.ConnectError:
+                if time.monotonic() > connect_until:
+                    raise
+                time.sleep(0.1)
         if answer.status_code == 422:
             detail = answer.json()["detail"]
             raise InputError(detail["where"], detail["reason"])
