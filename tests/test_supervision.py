@@ -104,7 +104,8 @@ def test_each_killed_service_is_restarted_and_the_cell_goes_on(tmp_path, monkeyp
             wait_for(lambda: states.last(lambda s: s.status == "ok" and s.seq > 200), "the new plant running")
             after_kill = [d for t, d in diags.timed() if t > killed_at]
             assert any(d.mode == "fault" for d in after_kill) and said(lines, "no valid state for 500 ms", mark)
-            assert any("state_recovered" in d.flags for d in after_kill), [d.flags for d in after_kill]
+            # recovered (its log: a diagnostics sample, which reports the flag once, may be dropped under load)
+            assert said(lines, "the plant is back: holding its position", mark)
             answered = [c.seq for t, c in commands.timed() if t >= restarted_at and c.deployment_id == active]
             assert answered and answered[0] <= 5  # the commands answer the new plant's states
 
