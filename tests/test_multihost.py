@@ -66,8 +66,14 @@ def test_cell_tracks_survives_a_router_restart_and_resumes(cell):
         deployment = deploy_and_wait(api, body, 60.0, "test_multihost")["id"]
         headers = {"Authorization": f"Bearer {cell.token}"}
         httpx.post(f"{api}/trajectory", json={"kind": "named", "name": "paper"}, headers=headers).raise_for_status()
-        tracking = wait_for(lambda: diagnostics.last(lambda d: d.deployment_id == deployment and d.mode == "trajectory"
-                                                     and d.cycles > 500), "tracking on the plant host")
+        try:
+            tracking = wait_for(lambda: diagnostics.last(lambda d: d.deployment_id == deployment
+                                                         and d.mode == "trajectory" and d.cycles > 500),
+                                "tracking on the plant host")
+        except AssertionError as e:  # what each host said, and what the test saw last
+            raise AssertionError(f"{e}; last diagnostics {diagnostics.last()}; last state "
+                                 f"{states.last()}; logs: " + " | ".join(
+                                     f"{h}: {cell.log(h)[-1200:]}" for h in HOSTS)) from None
         wait_for(lambda: sum(c.deployment_id == deployment for c in commands.items) > 500, "commands arriving")
         stored = httpx.get(f"{api}/deployments", headers=headers).raise_for_status().json()
 
