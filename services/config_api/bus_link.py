@@ -30,8 +30,10 @@ class BusLink:
         self.session = open_session(zenoh_config)
         k = self.keys
         self._token = self.session.liveliness().declare_token(k.alive("config_api"))
-        self._deployment_pub = self.session.declare_publisher(k.deployment, reliability=zenoh.Reliability.RELIABLE)
-        self._trajectory_pub = self.session.declare_publisher(k.trajectory, reliability=zenoh.Reliability.RELIABLE)
+        # rare control messages: never dropped on a full queue (Zenoh's default for data is to drop)
+        control = {"reliability": zenoh.Reliability.RELIABLE, "congestion_control": zenoh.CongestionControl.BLOCK}
+        self._deployment_pub = self.session.declare_publisher(k.deployment, **control)
+        self._trajectory_pub = self.session.declare_publisher(k.trajectory, **control)
         self._queryable = self.session.declare_queryable(k.deployment, self._answer_deployment)
         self._diag_sub = self.session.declare_subscriber(k.diagnostics, self._diagnostics_arrived)
         self._alive_sub = self.session.liveliness().declare_subscriber(k.alive_any, self._liveliness_changed,
