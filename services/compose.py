@@ -296,7 +296,7 @@ def free_port() -> int:
     high = _ephemeral_low()
     low = max(1024, high - 16384)
     rng = random.SystemRandom()
-    for _ in range(100 if high - low >= 1024 else 0):
+    for _ in range(100 if high - low >= 1024 else 0):  # (no room below the range: no draw)
         port = rng.randrange(low, high)
         if port in _handed_out:
             continue

@@ -59,6 +59,13 @@ def _read(path: Path) -> dict:
     return out
 
 
+def _interrupt(proc: subprocess.Popen) -> None:
+    """A `mrrctl record` still running (the test failed before it ended): SIGINT, as Ctrl-C."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+
+
 def _bus_counts(records: dict) -> dict:
     return {t: len(v) for t, v in records.items() if t.startswith("mrrctl/")}
 
@@ -164,9 +171,7 @@ def test_mrrctl_record_writes_what_the_bus_carried(tmp_path):
         after = time.time()
         session.close()
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=30)
+        _interrupt(proc)
     assert proc.returncode == 0, stderr
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["rejected"] == {"state": 1, "command": 0, "diagnostics": 0, "deployment": 0}
@@ -278,9 +283,7 @@ def test_mrrctl_record_follows_the_deployment_for_the_live_view_channels(tmp_pat
         stdout, stderr = proc.communicate(timeout=60)
         session.close()
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=30)
+        _interrupt(proc)
     assert proc.returncode == 0, stderr
     records = _read(out)
     assert _bus_counts(records) == {keys.state: 3}
