@@ -14,7 +14,8 @@ them, beside what this machine's bus and one process allow. Every ratio compares
   controller service) for ``--colocated-s`` s.
 - ``in_process``: the same control cycle in this process, no bus: decode of the state, the cycle
   (reference, step, guard), encode of the command, over ``--cycles`` periods of the Panda following
-  eq. 32 on the MuJoCo plant (whose step is not timed).
+  eq. 32 on the MuJoCo plant (whose step is not timed), back to back and again paced at the control
+  rate (``paced_cycle_us``: a sleep to the next period between cycles, as the service waits for states).
 - ``lockstep``: paper-5 at 500 Hz following its named trajectory for ``--lockstep-s`` wall seconds:
   simulated seconds per wall second (read from the diagnostics), beside ``pingpong_realtime_factor``:
   the same for a zero-work ping-pong of state-sized samples with ``bench.echo`` over a bus of the
@@ -24,7 +25,8 @@ them, beside what this machine's bus and one process allow. Every ratio compares
   ``--redeploys``, with the POST's own answer and the first state of the new deployment as phases.
 - ``transport_floor``: samples of a JointState's size sent at 1 kHz for ``--floor-s`` s to
   ``bench.echo``, a process that sends each one straight back; round trip and the fraction slower than
-  one period.
+  one period. Like the ping-pong, under the scheduler and the CPUs' idle-exit request
+  (``cpu_latency_us``, deploy/compose.yaml) that the stack's control services had.
 
 ``targets_met`` holds one boolean per target of TARGETS; ``held_back_by`` names, for each target not
 met, the stage or phase with the largest share, with its numbers.
@@ -54,7 +56,8 @@ from services import stages
 from services.bus import close_session, on_network_thread, open_session, wait_alive
 from services.cli.deploy import deploy_and_wait
 from services.cli.up import stack_services
-from services.compose import Stack, free_port, highest_rt_priority, realtime_threads
+from services.compose import (Stack, free_port, highest_rt_priority, lowest_cpu_latency, realtime_threads,
+                              request_cpu_latency)
 from services.config_api.auth import auth_headers
 from services.runtime import tune_for_latency
 from shared.cycle import ControlCycle, prepare
@@ -160,6 +163,9 @@ class BenchStack:
         with realtime_threads(highest_rt_priority(services)) as granted:  # stamps as prompt as the loop
             self.session = open_session(port=int(env["MRRCTL_ZENOH_PORT"]))
         self.rt_priority = highest_rt_priority(services) if granted else 0
+        self.cpu_latency_us = lowest_cpu_latency(services)  # what the launcher will hold for them, if it may
+        if self.cpu_latency_us is not None and not _release(request_cpu_latency(self.cpu_latency_us)):
+            self.cpu_latency_us = None
         self.out = io.StringIO()
         self.stack = Stack(services, env=env, out=self.out, colour=False,
                            liveliness=lambda key: wait_alive(self.session, key, 0.0))
@@ -232,6 +238,7 @@ def realtime(duration_s: float, workdir: Path, co_located: bool = False) -> dict
     clear = outside_stalls(t_state, probe.stalls, period)
     cycles = after.cycles - before.cycles
     return {"assembly": "panda", "rate_hz": 1.0 / period, "duration_s": duration_s, "rt_priority": s.rt_priority,
+            "cpu_latency_us": s.cpu_latency_us,
             "states": int(seqs.size), "state_rate_hz": seqs.size / duration_s,
             "state_to_command_us": _percentiles_us(t_command[answered] - t_state[answered]),
             "lost_commands": int(np.count_nonzero(~answered)),
@@ -245,7 +252,8 @@ def realtime(duration_s: float, workdir: Path, co_located: bool = False) -> dict
 
 
 def in_process(cycles: int) -> dict:
-    """The Panda's control cycle in this process (see the module docstring)."""
+    """The Panda's control cycle in this process (see the module docstring): back to back, and paced
+    at the control rate (a sleep to the next period between cycles, as the service waits for states)."""
     body = assembly_body("panda", "panda")
     msg = DeploymentMsg("in-process", {k: body[k] for k in body if k not in ("settings", "plant")},
                         body["settings"], body["plant"], time.time())
@@ -254,20 +262,32 @@ def in_process(cycles: int) -> dict:
     cycle.deploy(prepare(spec, build_deployment(spec)))
     plant = Plant(spec.assembly, plant_spec_of(spec, PlantSpec()))
     tune_for_latency()
-    took = np.zeros(cycles)
-    for k in range(-1, cycles):
-        q, qd = plant.measure()
-        data = encode(JointState(k + 2, plant.time, q, qd, spec.id))
-        start = time.perf_counter()
-        command = cycle.on_states((decode(data, JointState),), start)
-        encode(command)
-        if k >= 0:
-            took[k] = time.perf_counter() - start
-        else:
-            cycle.on_trajectory(TrajectoryRequest("named", name="paper"))
-        plant.step(command.tau)
-    return {"what": "decode + ControlCycle.on_states + encode, the Panda following eq. 32, no bus",
-            "cycles": cycles, "cycle_us": _percentiles_us(took)}
+    seq = 1
+
+    def timed(period: float) -> np.ndarray:
+        nonlocal seq
+        took, next_tick = np.zeros(cycles), time.perf_counter()
+        for k in range(-1, cycles):
+            q, qd = plant.measure()
+            seq += 1
+            data = encode(JointState(seq, plant.time, q, qd, spec.id))
+            start = time.perf_counter()
+            command = cycle.on_states((decode(data, JointState),), start)
+            encode(command)
+            if k >= 0:
+                took[k] = time.perf_counter() - start
+            elif cycle.mode == "hold":
+                cycle.on_trajectory(TrajectoryRequest("named", name="paper"))
+            plant.step(command.tau)
+            next_tick += period
+            if period and next_tick > time.perf_counter():
+                time.sleep(next_tick - time.perf_counter())
+        return took
+
+    back_to_back, paced = timed(0.0), timed(spec.period_s)
+    return {"what": "decode + ControlCycle.on_states + encode, the Panda following eq. 32, no bus; paced: one "
+                    "cycle per control period", "cycles": cycles, "cycle_us": _percentiles_us(back_to_back),
+            "paced_cycle_us": _percentiles_us(paced)}
 
 
 def redeploy_work(names=("paper-2", "paper-5")) -> dict:
@@ -350,10 +370,20 @@ def redeploy(redeploys: int, workdir: Path) -> dict:
                     "the wall clock; phases: the POST answered (design made, published), the plant's first state of it"}
 
 
-class _Echo:
-    """bench.echo on a private bus, with a session of this process on the same bus."""
+def _release(latency_fd: int | None) -> bool:
+    """End a ``request_cpu_latency``; whether there was one."""
+    if latency_fd is None:
+        return False
+    os.close(latency_fd)
+    return True
 
-    def __init__(self, key: str = "mrrctl-bench/echo"):
+
+class _Echo:
+    """bench.echo on a private bus, with a session of this process on the same bus; the CPUs held to
+    ``cpu_latency_us`` (None: no request) until ``close``, as the launcher holds them for a stack."""
+
+    def __init__(self, cpu_latency_us: int | None, key: str = "mrrctl-bench/echo"):
+        self._latency_fd = None if cpu_latency_us is None else request_cpu_latency(cpu_latency_us)
         self.key, port = key, free_port()
         self.session = open_session(port=port)
         self._process = subprocess.Popen([sys.executable, "-m", "bench.echo", key], cwd=ROOT,
@@ -371,13 +401,16 @@ class _Echo:
         self._process.terminate()
         self._process.wait(10.0)
         close_session(self.session)
+        _release(self._latency_fd)
 
 
-def transport_floor(duration_s: float, rt_priority: int, rate_hz: float = 1000.0) -> dict:
+def transport_floor(duration_s: float, rt_priority: int, cpu_latency_us: int | None,
+                    rate_hz: float = 1000.0) -> dict:
     """Round trips to bench.echo on a private bus (see the module docstring), both ends under the
-    scheduler the control services had (SCHED_FIFO at ``rt_priority``; 0: the normal one)."""
+    scheduler the control services had (SCHED_FIFO at ``rt_priority``; 0: the normal one) and the
+    CPUs under their idle-exit request (``cpu_latency_us``; None: none)."""
     with realtime_threads(rt_priority):  # the echo process, forked here, inherits it
-        echo = _Echo()
+        echo = _Echo(cpu_latency_us)
     sent: dict[int, float] = {}
     back: dict[int, float] = {}
     try:
@@ -405,10 +438,11 @@ def transport_floor(duration_s: float, rt_priority: int, rate_hz: float = 1000.0
             "late_fraction": sum(1 for k, t in sent.items() if back.get(k, np.inf) - t > period) / len(sent)}
 
 
-def pingpong(duration_s: float, rt_priority: int) -> dict:
-    """A zero-work lockstep loop: the next ping goes out as the previous pong arrives."""
+def pingpong(duration_s: float, rt_priority: int, cpu_latency_us: int | None) -> dict:
+    """A zero-work lockstep loop: the next ping goes out as the previous pong arrives (scheduler and
+    idle-exit request as for ``transport_floor``)."""
     with realtime_threads(rt_priority):
-        echo = _Echo()
+        echo = _Echo(cpu_latency_us)
     count, done = [0], threading.Event()
     try:
         def answered(sample) -> None:
@@ -430,6 +464,16 @@ def pingpong(duration_s: float, rt_priority: int) -> dict:
 
 
 CYCLE_STAGES = ("decode", "step", "guard", "encode")  # the controller's ``cycle`` stage: states in hand -> encoded
+
+
+def _stage_sums(breakdown: dict) -> dict:
+    """Per service, the p50 of its stages summed: the hop into it (wake) apart from its own work."""
+    out = {}
+    for service, stages_ in breakdown.items():
+        work = [n for n in (stages_ or {}) if n not in ("wake", "cycle", "tick_late")]
+        out[service] = {"wake": round((stages_ or {}).get("wake", {}).get("p50_us", 0.0)),
+                        "work": round(sum(stages_[n]["p50_us"] for n in work))}
+    return out
 
 
 def _largest(breakdown: dict | None, quantile: str, among: tuple[str, ...] | None = None) -> str:
@@ -456,8 +500,9 @@ def run(args) -> dict:
         redeployed = redeploy(args.redeploys, Path(tmp))
     local = in_process(args.cycles)
     redeployed["in_process_ms"] = redeploy_work()
-    floor = transport_floor(args.floor_s, rt["rt_priority"])
-    ls["pingpong_realtime_factor"] = pingpong(args.pingpong_s, rt["rt_priority"])["realtime_factor"]
+    floor = transport_floor(args.floor_s, rt["rt_priority"], rt["cpu_latency_us"])
+    ls["pingpong_realtime_factor"] = pingpong(args.pingpong_s, rt["rt_priority"],
+                                              rt["cpu_latency_us"])["realtime_factor"]
     controller = rt["breakdown"]["controller"] or {}
     service_cycle_p50 = controller.get("cycle", {}).get("p50_us", np.inf)
     measured = {
@@ -478,8 +523,13 @@ def run(args) -> dict:
                            f"controller {_largest(controller, 'p99_us')}; plant "
                            f"{_largest(rt['breakdown']['plant'], 'p99_us')}",
         "service_cycle": f"service cycle p50 {service_cycle_p50:.0f} us vs in-process "
-                         f"{local['cycle_us']['p50']:.0f} us; controller {_largest(controller, 'p50_us', CYCLE_STAGES)}",
-        "lockstep": f"lockstep {ls['realtime_factor']:.2f} vs ping-pong {ls['pingpong_realtime_factor']:.2f}; plant "
+                         f"{local['cycle_us']['p50']:.0f} us (paced at the control rate "
+                         f"{local['paced_cycle_us']['p50']:.0f} us); controller "
+                         f"{_largest(controller, 'p50_us', CYCLE_STAGES)}",
+        "lockstep": f"lockstep {ls['realtime_factor']:.2f} vs ping-pong {ls['pingpong_realtime_factor']:.2f}: a "
+                    f"period takes {1e6 / (PINGPONG_RATE_HZ * ls['realtime_factor']):.0f} us against a round trip of "
+                    f"{1e6 / (PINGPONG_RATE_HZ * ls['pingpong_realtime_factor']):.0f} us; stage p50 sums (us) "
+                    f"{json.dumps(_stage_sums(ls['breakdown']))}; plant "
                     f"{_largest(ls['breakdown']['plant'], 'p50_us')}; controller "
                     f"{_largest(ls['breakdown']['controller'], 'p50_us')}",
         "colocated_p99": f"p99 {colocated['state_to_command_us']['p99']:.0f} us vs in-process "

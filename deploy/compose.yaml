@@ -11,6 +11,10 @@
 # Both also run under SCHED_FIFO (rt_priority; MRRCTL_RT_PRIORITY, 0 turns it off), so that an API
 # request or a deployment being computed does not delay a cycle; without the permission to (root,
 # CAP_SYS_NICE or `ulimit -r`) the launcher says so and runs them under the normal scheduler.
+# While they run, the launcher keeps every CPU out of idle states that take longer than
+# cpu_latency_us to leave (MRRCTL_CPU_LATENCY_US; 0: idle CPUs poll, "" makes no request): on a VM
+# a halted CPU takes 100-300 us to wake, about doubling the loop's latency (`mrrctl bench loop`
+# reports the transport floor under the same request). It needs write access to /dev/cpu_dma_latency.
 # A service that fails (exits with a code other than 0, or is killed) is restarted after a backoff of
 # 0.5 s, doubled for each further restart within a minute; more than 5 restarts in a minute stop the
 # stack (`mrrctl up` exits with code 1). A restarted controller finds its plant in the safe stop
@@ -30,6 +34,7 @@ services:
     stop_signal: SIGINT
     cpuset: "${MRRCTL_PLANT_CPUS:-0}"
     rt_priority: "${MRRCTL_RT_PRIORITY:-50}"
+    cpu_latency_us: "${MRRCTL_CPU_LATENCY_US:-0}"
 
   controller:
     command: ["${PYTHON}", "-m", "services.controller", "--robot", "${ROBOT}", "--clock", "${CLOCK:-realtime}"]
@@ -44,6 +49,7 @@ services:
     stop_signal: SIGINT
     cpuset: "${MRRCTL_CONTROLLER_CPUS:-1}"
     rt_priority: "${MRRCTL_RT_PRIORITY:-50}"
+    cpu_latency_us: "${MRRCTL_CPU_LATENCY_US:-0}"
 
   config_api:
     command: ["${PYTHON}", "-m", "services.config_api", "--robot", "${ROBOT}", "--host", "127.0.0.1",

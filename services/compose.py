@@ -26,6 +26,10 @@ The file follows docker compose's shape, for processes instead of containers::
         rt_priority: 50                 # SCHED_FIFO at this priority (1-99; 0 or absent: the normal
                                         #   scheduler), as a real-time control thread is run; needs
                                         #   CAP_SYS_NICE or an rtprio limit, else it runs normally
+        cpu_latency_us: 0               # while it runs, no CPU enters an idle state whose exit takes
+                                        #   longer than this (a PM QoS request, as cyclictest makes;
+                                        #   0: idle CPUs poll); "" or absent: no request. Needs write
+                                        #   access to /dev/cpu_dma_latency, else it runs without
 
 ``Stack`` starts the services in dependency order, prefixes (and colours, on a terminal) their
 output lines, supervises them, and stops them in reverse order.
@@ -37,6 +41,7 @@ import random
 import re
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -54,7 +59,7 @@ from shared.errors import InputError
 READY_KINDS = ("log", "http", "liveliness")
 _VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 _SERVICE_KEYS = {"command", "environment", "depends_on", "ready", "restart", "stop_signal", "stop_grace_s", "cpuset",
-                "rt_priority", "restart_backoff_s", "restart_limit_per_minute"}
+                "rt_priority", "cpu_latency_us", "restart_backoff_s", "restart_limit_per_minute"}
 _RESTART_KEYS = ("restart_backoff_s", "restart_limit_per_minute")  # only with restart: on-failure
 RESTART_WINDOW_S = 60.0  # restart_limit_per_minute counts the restarts within this window
 MAX_RESTART_BACKOFF_S = 60.0
@@ -62,6 +67,8 @@ MAX_RESTARTS_PER_MINUTE = 100
 _CPU_RANGE = re.compile(r"(\d+)(?:-(\d+))?")
 MAX_CPU = 4095  # the highest CPU number a cpuset may name
 MAX_RT_PRIORITY = 99  # SCHED_FIFO priorities are 1..99 on Linux
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # Linux's PM QoS interface for the CPUs' idle-exit latency
+MAX_CPU_LATENCY_US = 2_000_000_000  # the device's own default: no limit
 _COLOURS = ("36", "33", "35", "32", "34", "31")
 
 
@@ -86,6 +93,7 @@ class ServiceSpec:
     stop_grace_s: float = 5.0
     cpuset: frozenset[int] = frozenset()  # empty: any CPU
     rt_priority: int = 0  # SCHED_FIFO priority; 0: the normal scheduler
+    cpu_latency_us: int | None = None  # the idle-exit latency held while it runs; None: no request
 
 
 class StackError(RuntimeError):
@@ -136,6 +144,15 @@ def _rt_priority(text: str, where: str) -> int:
     return int(text)
 
 
+def _cpu_latency(text: str, where: str) -> int | None:
+    """``"0"`` -> 0 µs; ``""`` -> None (no request)."""
+    if not text.strip():
+        return None
+    if not re.fullmatch(r"\d+", text.strip()) or int(text) > MAX_CPU_LATENCY_US:
+        raise InputError(where, f"must be a whole number of µs from 0 to {MAX_CPU_LATENCY_US}, got {text!r}")
+    return int(text)
+
+
 def _service(name: str, data, variables: dict, where: str) -> ServiceSpec:
     if not isinstance(data, dict):
         raise InputError(where, "must be a mapping")
@@ -179,9 +196,11 @@ def _service(name: str, data, variables: dict, where: str) -> ServiceSpec:
     if isinstance(grace, bool) or not isinstance(grace, (int, float)) or not grace > 0:
         raise InputError(f"{where}.stop_grace_s", f"must be a positive number of seconds, got {grace!r}")
     cpuset = _cpuset(substitute(str(data.get("cpuset", "")), variables, f"{where}.cpuset"), f"{where}.cpuset")
+    def field(key: str, default: str) -> str:
+        return substitute(str(data.get(key, default)), variables, f"{where}.{key}")
     return ServiceSpec(name, command, env, depends, ready, *restart, getattr(signal, stop_name), float(grace),
-                       cpuset, _rt_priority(substitute(str(data.get("rt_priority", "0")), variables,
-                                                       f"{where}.rt_priority"), f"{where}.rt_priority"))
+                       cpuset, _rt_priority(field("rt_priority", "0"), f"{where}.rt_priority"),
+                       _cpu_latency(field("cpu_latency_us", ""), f"{where}.cpu_latency_us"))
 
 
 def _restart_policy(data: dict, where: str) -> tuple[bool, float, int]:
@@ -278,6 +297,23 @@ def realtime_threads(priority: int):
             os.sched_setscheduler(0, *before)
 
 
+def request_cpu_latency(limit_us: int) -> int | None:
+    """A PM QoS request that no CPU of the machine enters an idle state whose exit takes longer than
+    ``limit_us`` µs, held while the returned file descriptor is open (``os.close`` ends it; so does
+    the process's end). None where the device is missing or not writable (not root)."""
+    try:
+        fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY)
+    except OSError:
+        return None
+    os.write(fd, struct.pack("=i", limit_us))
+    return fd
+
+
+def lowest_cpu_latency(services: tuple[ServiceSpec, ...]) -> int | None:
+    """The strictest idle-exit latency a stack's services hold (None: none asks for one)."""
+    return min((s.cpu_latency_us for s in services if s.cpu_latency_us is not None), default=None)
+
+
 _handed_out: set[int] = set()  # free_port's answers in this process
 
 
@@ -325,6 +361,7 @@ class _Running:
         self.started = 0.0  # time.monotonic() of the last start
         self.process: subprocess.Popen | None = None
         self._reader: threading.Thread | None = None
+        self._latency_fd: int | None = None  # its cpu_latency_us request, held while it runs
 
     def start(self) -> None:
         self.matched.clear()
@@ -336,6 +373,7 @@ class _Running:
                                         stderr=subprocess.STDOUT, text=True, bufsize=1, start_new_session=True)
         self._pin(self.process.pid)
         self._prioritise(self.process.pid)
+        self._hold_cpus_awake()
         self._reader = threading.Thread(target=self._read, args=(self.process,), daemon=True,
                                         name=f"log-{self.spec.name}")
         self._reader.start()
@@ -359,6 +397,16 @@ class _Running:
             self._write(f"rt_priority {self.spec.rt_priority}: not permitted here (needs CAP_SYS_NICE or an "
                         "rtprio limit), running under the normal scheduler")
 
+    def _hold_cpus_awake(self) -> None:
+        """Its cpu_latency_us request, held by the launcher until the service stops."""
+        latency = self.spec.cpu_latency_us
+        if latency is None or self._latency_fd is not None:
+            return
+        self._latency_fd = request_cpu_latency(latency)
+        if self._latency_fd is None:
+            self._write(f"cpu_latency_us {latency}: not permitted here (needs write access to "
+                        f"{CPU_LATENCY_DEVICE}), running without")
+
     def _read(self, process: subprocess.Popen) -> None:
         pattern = re.compile(self.spec.ready.target) if self.spec.ready and self.spec.ready.kind == "log" else None
         for line in process.stdout:
@@ -377,19 +425,19 @@ class _Running:
 
     def stop(self) -> None:
         p = self.process
-        if p is None or p.poll() is not None:
-            self._join_reader()
-            self.process, self.ready = None, False
-            return
-        _signal_group(p, self.spec.stop_signal)
-        try:
-            p.wait(self.spec.stop_grace_s)
-        except subprocess.TimeoutExpired:
-            _signal_group(p, signal.SIGKILL)
-            p.wait()
-        _signal_group(p, signal.SIGKILL)  # anything the service left running in its group
+        if p is not None and p.poll() is None:
+            _signal_group(p, self.spec.stop_signal)
+            try:
+                p.wait(self.spec.stop_grace_s)
+            except subprocess.TimeoutExpired:
+                _signal_group(p, signal.SIGKILL)
+                p.wait()
+            _signal_group(p, signal.SIGKILL)  # anything the service left running in its group
         self._join_reader()
         self.process, self.ready = None, False
+        if self._latency_fd is not None:
+            os.close(self._latency_fd)
+            self._latency_fd = None
 
     def _join_reader(self) -> None:
         if self._reader is not None:

@@ -26,7 +26,8 @@ def test_loop_bench_reports_every_key():
     assert set(result["breakdown"]) == {"controller", "plant"}
     assert all(set(v) >= {"count", "p50_us", "p99_us"} for v in result["breakdown"]["controller"].values())
     assert result["breakdown"]["controller"]["wake"]["count"] > 0  # stamped across the hop
-    assert result["in_process"]["cycle_us"]["p50"] > 0
+    assert result["in_process"]["cycle_us"]["p50"] > 0 and result["in_process"]["paced_cycle_us"]["p50"] > 0
+    assert result["realtime"]["cpu_latency_us"] in (0, None)  # the shipped request, or not permitted here
     assert result["lockstep"]["realtime_factor"] > 0 and result["lockstep"]["pingpong_realtime_factor"] > 0
     assert result["redeploy_ms"] > 0 and set(result["redeploy"]["median_phases_ms"]) == {
         "post_ms", "first_state_ms", "first_command_ms"}

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -15,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from services.compose import Stack, StackError, highest_rt_priority, load_compose, realtime_threads, substitute
+from services.compose import (CPU_LATENCY_DEVICE, Stack, StackError, highest_rt_priority, load_compose,
+                              lowest_cpu_latency, realtime_threads, request_cpu_latency, substitute)
 from shared.errors import InputError
 from stacks import COMPOSE, gone
 from waiting import wait_for
@@ -88,6 +90,9 @@ def test_substitution_defaults_and_missing_variables():
     ("a: {command: [x], rt_priority: high}", "services.a.rt_priority", "whole number from 0 to 99"),
     ("a: {command: [x], rt_priority: 100}", "services.a.rt_priority", "got '100'"),
     ("a: {command: [x], rt_priority: -1}", "services.a.rt_priority", "got '-1'"),
+    ("a: {command: [x], cpu_latency_us: low}", "services.a.cpu_latency_us", "whole number of µs"),
+    ("a: {command: [x], cpu_latency_us: -5}", "services.a.cpu_latency_us", "got '-5'"),
+    ("a: {command: [x], cpu_latency_us: 3000000000}", "services.a.cpu_latency_us", "from 0 to 2000000000"),
 ])
 def test_bad_compose_files_name_the_field(tmp_path, body, where, words):
     path = write(tmp_path, f"services:\n  {body}\n")
@@ -110,6 +115,52 @@ def test_cpuset_pins_a_service_and_a_missing_cpu_is_left_out(tmp_path):
     assert f"free    | cpus {every}" in text
     shipped = load_compose(COMPOSE, {"PYTHON": "p", "ROBOT": "r", "API_PORT": 1, "DB": "d"})
     assert {s.name: s.cpuset for s in shipped} == {"plant": {0}, "controller": {1}, "config_api": frozenset()}
+
+
+def latency_requests_held() -> int:
+    """How many PM QoS requests this process (the launcher) holds open."""
+    fds = Path("/proc/self/fd")
+    return sum(1 for fd in fds.iterdir() if _target(fd) == CPU_LATENCY_DEVICE)
+
+
+def _target(fd: Path) -> str:
+    try:
+        return os.readlink(fd)
+    except OSError:  # closed meanwhile (e.g. the listing's own descriptor)
+        return ""
+
+
+def test_cpu_latency_is_held_by_the_launcher_while_the_service_runs(tmp_path):
+    path = write(tmp_path, f"""
+        services:
+          awake: {{command: {py("import time; print('up'); time.sleep(60)")}, cpu_latency_us: "${{US}}",
+                  ready: {{log: up}}}}
+          normal: {{command: {py("import time; print('up'); time.sleep(60)")}, ready: {{log: up}}}}
+        """)
+    services = load_compose(path, {"US": "7"})
+    assert {s.name: s.cpu_latency_us for s in services} == {"awake": 7, "normal": None}
+    probe = request_cpu_latency(2_000_000_000)  # whether this machine lets us (the request changes nothing)
+    permitted = probe is not None
+    if permitted:
+        os.close(probe)
+    before, out = latency_requests_held(), io.StringIO()
+    stack = Stack(services, out=out, colour=False)
+    try:
+        stack.start()
+        held = latency_requests_held() - before
+        if permitted:
+            current = struct.unpack("=i", Path(CPU_LATENCY_DEVICE).read_bytes()[:4])[0]
+            assert held == 1 and current <= 7  # the machine's limit is the strictest request
+        else:
+            assert held == 0 and "awake  | cpu_latency_us 7: not permitted here" in out.getvalue()
+        stack.service("awake").process.kill()  # it dies: its request ends when the launcher stops it
+        wait_for(lambda: stack.service("awake").exit_code() is not None, "the service's end")
+    finally:
+        stack.stop()
+    assert latency_requests_held() == before
+    shipped = load_compose(COMPOSE, {"PYTHON": "p", "ROBOT": "r", "API_PORT": 1, "DB": "d"})
+    assert {s.name: s.cpu_latency_us for s in shipped} == {"plant": 0, "controller": 0, "config_api": None}
+    assert lowest_cpu_latency(shipped) == 0 and lowest_cpu_latency(()) is None
 
 
 def fifo_permitted() -> bool:
