@@ -56,10 +56,9 @@ from services import stages
 from services.bus import close_session, on_network_thread, open_session, wait_alive
 from services.cli.deploy import deploy_and_wait
 from services.cli.up import stack_services
-from services.compose import (Stack, free_port, highest_rt_priority, lowest_cpu_latency, realtime_threads,
-                              request_cpu_latency)
+from services.compose import Stack, free_port, highest_rt_priority, lowest_cpu_latency, realtime_threads
 from services.config_api.auth import auth_headers
-from services.runtime import tune_for_latency
+from services.runtime import request_cpu_latency, tune_for_latency
 from shared.cycle import ControlCycle, prepare
 from shared.deployment import build_deployment, deployment_spec, designed, plant_spec_of
 from shared.feasibility import hold_check

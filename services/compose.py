@@ -41,7 +41,6 @@ import random
 import re
 import signal
 import socket
-import struct
 import subprocess
 import sys
 import threading
@@ -54,6 +53,7 @@ from typing import TextIO
 import httpx
 import yaml
 
+from services.runtime import CPU_LATENCY_DEVICE, request_cpu_latency
 from shared.errors import InputError
 
 READY_KINDS = ("log", "http", "liveliness")
@@ -67,7 +67,6 @@ MAX_RESTARTS_PER_MINUTE = 100
 _CPU_RANGE = re.compile(r"(\d+)(?:-(\d+))?")
 MAX_CPU = 4095  # the highest CPU number a cpuset may name
 MAX_RT_PRIORITY = 99  # SCHED_FIFO priorities are 1..99 on Linux
-CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # Linux's PM QoS interface for the CPUs' idle-exit latency
 MAX_CPU_LATENCY_US = 2_000_000_000  # the device's own default: no limit
 _COLOURS = ("36", "33", "35", "32", "34", "31")
 
@@ -295,18 +294,6 @@ def realtime_threads(priority: int):
     finally:
         if granted:
             os.sched_setscheduler(0, *before)
-
-
-def request_cpu_latency(limit_us: int) -> int | None:
-    """A PM QoS request that no CPU of the machine enters an idle state whose exit takes longer than
-    ``limit_us`` µs, held while the returned file descriptor is open (``os.close`` ends it; so does
-    the process's end). None where the device is missing or not writable (not root)."""
-    try:
-        fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY)
-    except OSError:
-        return None
-    os.write(fd, struct.pack("=i", limit_us))
-    return fd
 
 
 def lowest_cpu_latency(services: tuple[ServiceSpec, ...]) -> int | None:

@@ -1,9 +1,11 @@
 """What every service process shares at run time: the latency tuning of a control service's
-process and a rate-limited log for refusals of bus input."""
+process, the CPUs' idle-exit request, and a rate-limited log for refusals of bus input."""
 from __future__ import annotations
 
 import gc
 import math
+import os
+import struct
 import sys
 import threading
 import time
@@ -11,6 +13,7 @@ import time
 # the GIL hand-off interval of a service process (Python's default 5 ms): the cycle thread waiting for
 # the GIL held by another thread (diagnostics, deployment builder) waits at most this long
 SWITCH_INTERVAL_S = 0.0002
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"  # Linux's PM QoS interface for the CPUs' idle-exit latency
 
 
 def tune_for_latency() -> None:
@@ -19,6 +22,18 @@ def tune_for_latency() -> None:
     stay short. Called at start and after each deployment build."""
     sys.setswitchinterval(SWITCH_INTERVAL_S)
     gc.freeze()
+
+
+def request_cpu_latency(limit_us: int) -> int | None:
+    """A PM QoS request that no CPU of the machine enters an idle state whose exit takes longer than
+    ``limit_us`` µs, held while the returned file descriptor is open (``os.close`` ends it; so does
+    the process's end). None where the device is missing or not writable (not root)."""
+    try:
+        fd = os.open(CPU_LATENCY_DEVICE, os.O_WRONLY)
+    except OSError:
+        return None
+    os.write(fd, struct.pack("=i", limit_us))
+    return fd
 
 
 class LimitedLog:

@@ -16,8 +16,9 @@ from pathlib import Path
 
 import pytest
 
-from services.compose import (CPU_LATENCY_DEVICE, Stack, StackError, highest_rt_priority, load_compose,
-                              lowest_cpu_latency, realtime_threads, request_cpu_latency, substitute)
+from services.compose import (Stack, StackError, highest_rt_priority, load_compose, lowest_cpu_latency,
+                              realtime_threads, substitute)
+from services.runtime import CPU_LATENCY_DEVICE, request_cpu_latency
 from shared.errors import InputError
 from stacks import COMPOSE, gone
 from waiting import wait_for

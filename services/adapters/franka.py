@@ -33,6 +33,7 @@ import pylibfranka
 
 from services.bus import end_process, service_main, stop_on_signals
 from services.cycle_host import CycleHost
+from services.runtime import CPU_LATENCY_DEVICE, request_cpu_latency
 from shared.deployment import DeploymentSpec
 from shared.assembly import load_assembly
 from shared.errors import InputError
@@ -205,6 +206,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control", choices=CONTROLS, default="co-located",
                    help="co-located: the control cycle runs in this process, in the 1 kHz loop (default); "
                         "networked: commands come from a controller service over the bus")
+    p.add_argument("--cpu-latency-us", type=int, default=0, metavar="US",
+                   help="while it runs, keep every CPU out of idle states that take longer than US to leave "
+                        "(a PM QoS request on /dev/cpu_dma_latency; default 0: idle CPUs poll; -1: none)")
 
 
 def run(args) -> int:
@@ -215,6 +219,9 @@ def run(args) -> int:
         return 1
     adapter = FrankaAdapter(args.robot, io, control=args.control, watchdog_periods=args.watchdog,
                             zenoh_config=args.zenoh)
+    if args.cpu_latency_us >= 0 and request_cpu_latency(args.cpu_latency_us) is None:  # held until the end
+        log_stderr(f"franka {args.robot}: --cpu-latency-us {args.cpu_latency_us}: not permitted here (needs write "
+                   f"access to {CPU_LATENCY_DEVICE}), running without")
     stop = threading.Event()
     stop_on_signals(stop)
     try:
