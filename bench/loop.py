@@ -250,9 +250,10 @@ def realtime(duration_s: float, workdir: Path, co_located: bool = False) -> dict
             "controller_dropped": after.dropped, "host_stalls": probe.summary(period), "breakdown": breakdown}
 
 
-def in_process(cycles: int) -> dict:
+def in_process(cycles: int, cpu_latency_us: int | None = None) -> dict:
     """The Panda's control cycle in this process (see the module docstring): back to back, and paced
-    at the control rate (a sleep to the next period between cycles, as the service waits for states)."""
+    at the control rate (a sleep to the next period between cycles, as the service waits for states),
+    with the CPUs under the services' idle-exit request (``cpu_latency_us``; None: none)."""
     body = assembly_body("panda", "panda")
     msg = DeploymentMsg("in-process", {k: body[k] for k in body if k not in ("settings", "plant")},
                         body["settings"], body["plant"], time.time())
@@ -283,7 +284,11 @@ def in_process(cycles: int) -> dict:
                 time.sleep(next_tick - time.perf_counter())
         return took
 
-    back_to_back, paced = timed(0.0), timed(spec.period_s)
+    latency_fd = None if cpu_latency_us is None else request_cpu_latency(cpu_latency_us)
+    try:
+        back_to_back, paced = timed(0.0), timed(spec.period_s)
+    finally:
+        _release(latency_fd)
     return {"what": "decode + ControlCycle.on_states + encode, the Panda following eq. 32, no bus; paced: one "
                     "cycle per control period", "cycles": cycles, "cycle_us": _percentiles_us(back_to_back),
             "paced_cycle_us": _percentiles_us(paced)}
@@ -497,7 +502,7 @@ def run(args) -> dict:
         colocated = realtime(args.colocated_s, Path(tmp), co_located=True)
         ls = lockstep(args.lockstep_s, Path(tmp))
         redeployed = redeploy(args.redeploys, Path(tmp))
-    local = in_process(args.cycles)
+    local = in_process(args.cycles, rt["cpu_latency_us"])
     redeployed["in_process_ms"] = redeploy_work()
     floor = transport_floor(args.floor_s, rt["rt_priority"], rt["cpu_latency_us"])
     ls["pingpong_realtime_factor"] = pingpong(args.pingpong_s, rt["rt_priority"],
