@@ -11,8 +11,11 @@ hand-published one) is designed by its receiver.
 """
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
+import threading
+from collections import OrderedDict
 from dataclasses import dataclass, fields, replace
 
 import numpy as np
@@ -27,6 +30,38 @@ from .plant_spec import PlantSpec
 
 DESIGN_VERSION = 2  # 2: constant Q weights q_diag, lambda_min_min, omega_requested; design warnings
 _GAIN_ARRAYS = ("kp", "ki", "kd", "p_unit", "integral_limit", "q_diag")
+RECENT = 16  # models and designs each process keeps for a deployment of the same inputs
+
+
+class Recent:
+    """At most ``size`` values by key, the least recently used dropped first; thread-safe."""
+
+    def __init__(self, size: int = RECENT):
+        self.size = size
+        self._items: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, key):
+        """The value of ``key`` (now the most recently used), or None."""
+        with self._lock:
+            value = self._items.get(key)
+            if value is not None:
+                self._items.move_to_end(key)
+            return value
+
+    def put(self, key, value) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
+
+
+_models = Recent()  # inputs_digest(assembly, uncertainty=...) -> RobotModel (checked)
+_designs = Recent()  # design digest -> (Deployment, design field)
 
 
 @dataclass(frozen=True, eq=False)
@@ -51,9 +86,9 @@ class DeploymentSpec:
         return design_digest(self.assembly, self.settings, self.uncertainty)
 
 
-def deployment_spec(msg: DeploymentMsg, like: DeploymentSpec | None = None) -> DeploymentSpec:
-    """Parse and build everything ``msg`` describes; InputError names the deployment and the field.
-    ``like``: a spec already read of the same assembly and uncertainty, whose model is reused."""
+def deployment_spec(msg: DeploymentMsg) -> DeploymentSpec:
+    """Parse and build everything ``msg`` describes (a recent model of the same inputs reused);
+    InputError names the deployment and the field."""
     where = f"deployment {msg.id!r}"
     assembly = assembly_from_dict(msg.assembly)
     settings = ControlSettings.from_dict(msg.settings, f"{where} settings")
@@ -61,10 +96,11 @@ def deployment_spec(msg: DeploymentMsg, like: DeploymentSpec | None = None) -> D
     if plant is not None and "rate_hz" in msg.plant and plant.rate_hz != settings.rate_hz:
         raise InputError(f"{where} plant.rate_hz", f"{plant.rate_hz} Hz differs from the control rate "
                                                    f"settings.rate_hz = {settings.rate_hz} Hz")
-    if like is not None and like.msg.assembly == msg.assembly and like.uncertainty == msg.uncertainty:
-        model = like.model
-    else:
+    key = inputs_digest(assembly, uncertainty=msg.uncertainty)
+    model = _models.get(key)
+    if model is None:
         model = _with_torque_limits(model_for(assembly, msg.uncertainty), where)
+        _models.put(key, model)
     if msg.design is not None and not isinstance(msg.design, dict):
         raise InputError(f"{where} design", "must be an object")
     return DeploymentSpec(msg.id, assembly, settings, plant, msg.uncertainty, model, msg.design, msg)
@@ -105,11 +141,16 @@ def _library_bytes_digest(assembly: Assembly) -> str:
     return h.hexdigest()
 
 
+def inputs_digest(assembly: Assembly, **inputs) -> str:
+    """sha256 of an assembly, the bytes of its library's files and further ``inputs`` (JSON values):
+    the key of whatever is built from them."""
+    inputs.update(assembly=assembly.to_dict(), library=_library_bytes_digest(assembly))
+    return hashlib.sha256(json.dumps(inputs, sort_keys=True, allow_nan=True).encode()).hexdigest()
+
+
 def design_digest(assembly: Assembly, settings: ControlSettings, uncertainty: dict | None) -> str:
     """The digest of every input of the design."""
-    inputs = {"version": DESIGN_VERSION, "assembly": assembly.to_dict(), "settings": settings.to_dict(),
-              "uncertainty": uncertainty, "library": _library_bytes_digest(assembly)}
-    return hashlib.sha256(json.dumps(inputs, sort_keys=True, allow_nan=True).encode()).hexdigest()
+    return inputs_digest(assembly, version=DESIGN_VERSION, settings=settings.to_dict(), uncertainty=uncertainty)
 
 
 def design_of(deployment: Deployment, digest: str) -> dict:
@@ -160,6 +201,14 @@ def build_deployment(spec: DeploymentSpec) -> Deployment:
 
 
 def designed(spec: DeploymentSpec) -> tuple[Deployment, dict]:
-    """Design ``spec`` here (the publisher's side): the deployment and its design field."""
-    deployment = make_deployment(spec.model, spec.settings, spec.id)
-    return deployment, design_of(deployment, spec.digest)
+    """Design ``spec`` here (the publisher's side): the deployment and its design field. A recent
+    design of the same digest is reused (the deployment relabelled, its bound's buffers shared:
+    to describe it; a controller builds its own, ``build_deployment``)."""
+    digest = spec.digest
+    made = _designs.get(digest)
+    if made is None:
+        deployment = make_deployment(spec.model, spec.settings, spec.id)
+        made = (deployment, design_of(deployment, digest))
+        _designs.put(digest, made)
+    deployment, design = made
+    return replace(deployment, id=spec.id), copy.deepcopy(design)

@@ -6,6 +6,7 @@ and held constant (zero-order hold) over the ``substeps`` physics steps of one c
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import replace
 
 import mujoco
@@ -52,6 +53,13 @@ class Plant:
     @property
     def time(self) -> float:
         return float(self._data.time)
+
+    def fresh(self) -> Plant:
+        """The same robot anew at rest (``reset``), on this one's compiled model: a state of its own."""
+        plant = copy.copy(self)
+        plant._data = mujoco.MjData(self._mj)
+        plant.reset()
+        return plant
 
     def reset(self, q0: np.ndarray | None = None) -> None:
         """Back to rest at ``q0`` (default: the rest configuration) at time 0, with the noise stream restarted from the seed."""

@@ -85,10 +85,10 @@ def checked(msg: DeploymentMsg) -> DeploymentSpec:
         raise
 
 
-def design_for(msg: DeploymentMsg, like: DeploymentSpec | None = None) -> tuple[Deployment, dict]:
+def design_for(msg: DeploymentMsg) -> tuple[Deployment, dict]:
     """The deployment and the design of the message to publish, parsed as its receivers will parse
-    it (the model of ``like``, its checked draft, reused); InputError if it cannot be designed."""
-    return designed(deployment_spec(msg, like))
+    it (the model of its checked draft reused); InputError if it cannot be designed."""
+    return designed(deployment_spec(msg))
 
 
 class Deployer:
@@ -169,7 +169,7 @@ class Deployer:
                                                                 requested_by, uncertainty, client)
             try:  # the message as it will be published, designed once for every receiver
                 deployment, design = await asyncio.to_thread(
-                    design_for, self.message(self.store.deployment(deployment_id)), spec)
+                    design_for, self.message(self.store.deployment(deployment_id)))
             except Exception as e:  # InputError (422), or a numerical failure of the design (500)
                 self.store.mark_failed(deployment_id, str(e) if isinstance(e, InputError) else
                                        f"the design failed: {type(e).__name__}: {e}")

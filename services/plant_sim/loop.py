@@ -45,7 +45,7 @@ from services.cycle_host import CycleHost
 from services.plant_sim.reconfigure import Reconfigurer
 from services.runtime import tune_for_latency
 from shared.assembly import load_assembly
-from shared.deployment import DeploymentSpec, plant_spec_of
+from shared.deployment import DeploymentSpec, Recent, inputs_digest, plant_spec_of
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import DeploymentMsg
@@ -116,6 +116,7 @@ class SimPlant:
         self.stop = threading.Event()
         self._shown: SimRobot | None = None  # the robot whose states are on the bus
         self._q = self._qd = None  # its latest measured state
+        self._built = Recent()  # plants built, by inputs_digest: each deployment runs a fresh() one
         networked = control == "networked"
         self.adapter = PlantAdapter(robot, accept=self._accept, watchdog_periods=default_spec.watchdog_periods,
                                     on_torque=self._lockstep_step if clock == "lockstep" and networked else None,
@@ -138,7 +139,13 @@ class SimPlant:
         if current is not None and current.key == key:
             self._log(f"deployment {spec.id!r}: same robot, relabelled")
             return Accepted(current, watchdog_periods=plant_spec.watchdog_periods)
-        robot = SimRobot(Plant(spec.assembly, plant_spec), key)
+        digest = inputs_digest(spec.assembly, plant=key[1])
+        built = self._built.get(digest)
+        if built is None:
+            built = Plant(spec.assembly, plant_spec)
+            self._built.put(digest, built)
+        plant = built.fresh()
+        robot = SimRobot(plant, key)
         tune_for_latency()
         self._log(f"running {spec.assembly.name!r} ({robot.plant.dof} joints) at {plant_spec.rate_hz:g} Hz, "
                   f"deployment {spec.id!r}, clock {self.clock}")
