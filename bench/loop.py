@@ -58,7 +58,7 @@ from services.compose import Stack, free_port, highest_rt_priority, realtime_thr
 from services.config_api.auth import auth_headers
 from services.runtime import tune_for_latency
 from shared.cycle import ControlCycle, prepare
-from shared.deployment import build_deployment, deployment_spec, designed, plant_spec_of
+from shared.deployment import build_deployment, deployment_spec, designed, forget_recent, plant_spec_of
 from shared.feasibility import hold_check
 from shared.errors import InputError
 from shared.keys import robot_keys
@@ -273,9 +273,11 @@ def in_process(cycles: int) -> dict:
 def redeploy_work(names=("paper-2", "paper-5")) -> dict:
     """The work of one redeployment done in this process, ms per assembly: config_api's (the message
     read and checked; the hold check; the design on the model read) and a receiver's (the message read,
-    the shipped design checked and built, the cycle's side prepared)."""
+    the shipped design checked and built, the cycle's side prepared); built anew (not reused: see
+    shared.deployment), as the first deployment of an assembly is."""
     out = {}
     for name in names:
+        forget_recent()
         body = assembly_body(name, "paper-assemblies")
         msg = DeploymentMsg("work", {k: body[k] for k in body if k not in ("settings", "plant")}, body["settings"],
                             body["plant"], time.time())
@@ -286,6 +288,7 @@ def redeploy_work(names=("paper-2", "paper-5")) -> dict:
         t2 = time.perf_counter()
         _, design = designed(spec)
         t3 = time.perf_counter()
+        forget_recent()  # a receiver is another process
         received = deployment_spec(replace(msg, design=design))
         t4 = time.perf_counter()
         prepare(received, build_deployment(received))

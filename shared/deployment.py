@@ -59,9 +59,19 @@ class Recent:
             while len(self._items) > self.size:
                 self._items.popitem(last=False)
 
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+
 
 _models = Recent()  # inputs_digest(assembly, uncertainty=...) -> RobotModel (checked)
 _designs = Recent()  # design digest -> (Deployment, design field)
+
+
+def forget_recent() -> None:
+    """Drop the recent models and designs: the next deployment builds and designs anew (to measure it)."""
+    _models.clear()
+    _designs.clear()
 
 
 @dataclass(frozen=True, eq=False)

@@ -6,7 +6,6 @@ and held constant (zero-order hold) over the ``substeps`` physics steps of one c
 """
 from __future__ import annotations
 
-import copy
 from dataclasses import replace
 
 import mujoco
@@ -25,22 +24,28 @@ from .trajectory import rest_configuration
 class Plant:
     """One simulated robot. ``step`` advances one control period; ``time`` is in seconds."""
 
-    def __init__(self, assembly: Assembly, spec: PlantSpec, library: ModuleLibrary | None = None):
-        if library is None:
-            library = load_library(assembly.library, assembly.source_dir)
+    def __init__(self, assembly: Assembly, spec: PlantSpec, library: ModuleLibrary | None = None,
+                 like: Plant | None = None):
+        """``like``: a plant of the same assembly, spec and library, whose true model and compiled
+        MuJoCo model this one shares (read only) instead of building them again."""
         self.spec = spec
-        self.true_model: RobotModel = build_model(assembly, perturbed_library(library, spec.model_error, spec.seed))
+        if like is None:
+            if library is None:
+                library = load_library(assembly.library, assembly.source_dir)
+            self.true_model: RobotModel = build_model(assembly, perturbed_library(library, spec.model_error, spec.seed))
+            self.mjcf = mjcf_string(self.true_model, timestep=1.0 / (spec.rate_hz * spec.substeps),
+                                    payload_kg=spec.payload_kg, sigmoid="omit",
+                                    note=f"true parameters (model error {spec.model_error}, seed {spec.seed}), "
+                                         f"payload {spec.payload_kg} kg")
+            self._mj = mujoco.MjModel.from_xml_string(self.mjcf)
+        else:
+            self.true_model, self.mjcf, self._mj = like.true_model, like.mjcf, like._mj
         self.dof = self.true_model.dof
         self.joint_names = self.true_model.joint_names
         if spec.disturbance_nm and len(spec.disturbance_nm) != self.dof:
             raise InputError("plant.disturbance_nm", f"has {len(spec.disturbance_nm)} entries, the assembly "
                                                      f"{assembly.name!r} has {self.dof} joints")
         self._disturbance = np.zeros(self.dof) if not spec.disturbance_nm else np.asarray(spec.disturbance_nm, float)
-        self.mjcf = mjcf_string(self.true_model, timestep=1.0 / (spec.rate_hz * spec.substeps),
-                                payload_kg=spec.payload_kg, sigmoid="omit",
-                                note=f"true parameters (model error {spec.model_error}, seed {spec.seed}), "
-                                     f"payload {spec.payload_kg} kg")
-        self._mj = mujoco.MjModel.from_xml_string(self.mjcf)
         self._data = mujoco.MjData(self._mj)
         # the friction MJCF cannot express (sigmoid), applied as a joint torque; None if there is none
         sigmoid = tuple(g for g in self.true_model.friction if g.kind == GazSigmoid.kind)
@@ -53,13 +58,6 @@ class Plant:
     @property
     def time(self) -> float:
         return float(self._data.time)
-
-    def fresh(self) -> Plant:
-        """The same robot anew at rest (``reset``), on this one's compiled model: a state of its own."""
-        plant = copy.copy(self)
-        plant._data = mujoco.MjData(self._mj)
-        plant.reset()
-        return plant
 
     def reset(self, q0: np.ndarray | None = None) -> None:
         """Back to rest at ``q0`` (default: the rest configuration) at time 0, with the noise stream restarted from the seed."""

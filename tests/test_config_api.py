@@ -288,6 +288,47 @@ def test_a_stored_design_the_library_no_longer_matches_fails_after_a_restart(tmp
     assert row.error.startswith("cannot be rebuilt after a restart: ") and "design.digest" in row.error, row.error
 
 
+def test_a_request_of_recent_inputs_reuses_the_design_and_a_changed_input_designs_anew(tmp_path, monkeypatch):
+    """Redeploying an assembly with the inputs of a recent request (shared.deployment) publishes the
+    same design without a new Monte Carlo, equal to one made anew; a new uncertainty override or a
+    changed setting is designed again."""
+    shared.deployment.forget_recent()
+    monte_carlos = []
+    real = shared.control.automatic_gains
+
+    def counted(*args, **kwargs):
+        monte_carlos.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(shared.control, "automatic_gains", counted)
+    store, link = Store(tmp_path / "d.sqlite3"), RecordingLink()
+    deployer = Deployer(store, link)
+    fast = {"mc_samples": 200}
+
+    async def requests(*settings):
+        return [(await deployer.deploy(AssemblyIn(**PAPER_2, settings=s), "t"))[1] for s in settings]
+
+    first, again = asyncio.run(requests(fast, fast))
+    assert len(monte_carlos) == 1 and again.id != first.id and again.status == "pending"
+    assert again.design == first.design and again.summary == first.summary
+    published = [decode(data, DeploymentMsg) for data, _ in link.published]
+    assert [m.id for m in published] == [first.id, again.id] and published[1].design == first.design
+    build_deployment(deployment_spec(published[1]))  # a receiver takes it: the digest is of its inputs
+    shared.deployment.forget_recent()  # designed anew from the same message: the same bytes
+    _, fresh = shared.deployment.designed(deployment_spec(deployer.message(again)))
+    assert json.dumps(fresh) == json.dumps(again.design) and len(monte_carlos) == 2
+    deployer.set_uncertainty("improv", {"relative": {"mass": 0.2}}, "t")
+    widened, tuned = asyncio.run(requests(fast, {**fast, "kappa_init": 30.0}))
+    assert len(monte_carlos) == 4
+    digests = {r.design["digest"] for r in (first, widened, tuned)}
+    assert len(digests) == 3 and {r.summary["design_digest"] for r in (first, widened, tuned)} == digests
+    mass = first.summary["link_mass_kg"]
+    np.testing.assert_allclose(widened.summary["link_mass_kg"]["hi"], 1.2 * np.asarray(mass["nominal"]), rtol=1e-12)
+    assert tuned.summary["kappa_init"] == 30.0 != first.summary["kappa_init"]
+    store.close()
+    shared.deployment.forget_recent()
+
+
 def test_a_design_beyond_the_sampling_cap_is_refused_or_deployed_with_its_warning(api):
     """At 30 Hz eq. 24's omega is above 2 pi f_s / 30 (kappa_max = 0): 422 naming the cause, unless
     allow_kappa_over_cap accepts it; then the summary (POST answer and GET /deployment) says why."""

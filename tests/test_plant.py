@@ -65,6 +65,33 @@ def test_same_seed_same_run_and_other_seed_other_noise(paper5):
     np.testing.assert_array_equal(a.measure()[1], b.measure()[1])
 
 
+def test_a_plant_built_like_another_runs_as_a_new_build_with_a_state_of_its_own(paper5):
+    """``like`` (a redeployment of the same robot): the compiled model is shared, the run is the
+    same bit for bit as a plant built anew, and the two states stay apart."""
+    spec = PlantSpec(model_error=PAPER_ERROR, seed=7, payload_kg=1.0, disturbance_nm=(0.5,) * 6,
+                     disturbance_start_s=0.02)
+    first = Plant(paper5, spec)
+    rng = np.random.default_rng(1)
+    for _ in range(20):  # the first one has run before the second is built
+        first.step(rng.uniform(-5, 5, first.dof))
+    moved = first.true_state(), first.time
+    like, anew = Plant(paper5, spec, like=first), Plant(paper5, spec)
+    assert like._mj is first._mj and like.true_model is first.true_model and anew._mj is not first._mj
+    assert like.time == 0.0 and not np.any(like.true_state()[1])
+    for _ in range(50):
+        tau = rng.uniform(-5, 5, like.dof)
+        for a, b in zip(like.measure(), anew.measure()):
+            np.testing.assert_array_equal(a, b)
+        like.step(tau)
+        anew.step(tau)
+    for a, b in zip(like.true_state(), anew.true_state()):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(like.applied_torque, anew.applied_torque)
+    assert first.time == moved[1]  # untouched by the other's steps
+    for a, b in zip(first.true_state(), moved[0]):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_measurement_noise_statistics(paper5):
     spec = PlantSpec(sigma_q=4e-4, sigma_qd=0.03, seed=3)
     plant = Plant(paper5, spec)

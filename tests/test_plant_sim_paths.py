@@ -140,3 +140,25 @@ def test_a_new_plant_spec_rebuilds_the_robot_at_rest_and_the_same_one_relabels(s
     sim.cycle()
     _answer(sim, "d-c", time.monotonic())
     assert sim.adapter.mode == "running" and rebuilt.plant.time == pytest.approx(0.001)
+
+
+def test_a_robot_deployed_again_starts_anew_on_its_model_built_before(sim_on_bus):
+    """Back to an earlier robot (another one ran in between): a new plant at rest from time 0, its
+    compiled MuJoCo model reused (not built again), the earlier plant's state left as it was."""
+    sim = sim_on_bus("lockstep")
+    _deploy(sim, "d-1")
+    sim.cycle()
+    for _ in range(50):
+        _answer(sim, "d-1", time.monotonic())
+    first = sim.robot
+    _deploy(sim, "d-2", {"payload_kg": 2.0})  # another robot in between
+    sim.cycle()
+    _deploy(sim, "d-3")  # the first robot again
+    again = sim.robot
+    assert again is not first and again.key == first.key and again.plant is not first.plant
+    assert again.plant._mj is first.plant._mj  # not compiled again
+    assert again.plant.time == 0.0 and not np.any(again.plant.true_state()[1]) and sim.adapter.mode == "waiting"
+    assert first.plant.time == pytest.approx(0.05)
+    sim.cycle()  # its first state, then it runs as a new robot does
+    _answer(sim, "d-3", time.monotonic())
+    assert sim.adapter.mode == "running" and again.plant.time == pytest.approx(0.001)

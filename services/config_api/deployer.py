@@ -2,7 +2,8 @@
 (``shared.deployment.deployment_spec``) and check that it can hold itself (``shared.feasibility``:
 refused beyond ``max_joints`` or when gravity exceeds a torque limit at rest, warned when it does
 elsewhere in the joint range: the summary's ``warnings``), store it, make its controller design once
-off the event loop (``designed``: the Monte Carlo gains), store the design and publish the deployment with it, and follow
+off the event loop (``designed``: the Monte Carlo gains; a request of the same inputs as a recent one reuses its model
+and design), store the design and publish the deployment with it, and follow
 the controller's diagnostics to know when it runs. One deployment request is handled at a time.
 
 After a restart the stored design is published again as it was (no new Monte Carlo); a stored
@@ -72,17 +73,18 @@ def check_library(name: str, where: str = "assembly.library") -> None:
         raise InputError(where, f"{name!r} is not a library under deploy/libraries; known: {shipped_library_names()}")
 
 
-def checked(msg: DeploymentMsg) -> DeploymentSpec:
+def checked(msg: DeploymentMsg, max_joints: int = MAX_JOINTS) -> tuple[DeploymentSpec, list[str]]:
     """``deployment_spec(msg)`` of a request's draft message: the same checks as every receiver's,
     the InputError naming the field of the request (``settings.rate_hz``, not ``deployment 'request'
-    settings.rate_hz``)."""
+    settings.rate_hz``); then whether it can hold itself (``hold_check``: its warnings)."""
     try:
-        return deployment_spec(msg)
+        spec = deployment_spec(msg)
     except InputError as e:
         prefix = f"deployment {msg.id!r} "
         if e.where.startswith(prefix):
             raise InputError(e.where[len(prefix):], e.reason) from None
         raise
+    return spec, hold_check(spec.model, spec.settings, max_joints)
 
 
 def design_for(msg: DeploymentMsg) -> tuple[Deployment, dict]:
@@ -162,8 +164,7 @@ class Deployer:
         plant = dict(request.plant or {})  # {}: the plant's own spec
         draft = DeploymentMsg(id=_DRAFT, assembly=body, settings=dict(request.settings or {}), plant=plant,
                               uncertainty=uncertainty)
-        spec = await asyncio.to_thread(checked, draft)
-        holding = await asyncio.to_thread(hold_check, spec.model, spec.settings, self.max_joints)  # can it hold itself?
+        spec, holding = await asyncio.to_thread(checked, draft, self.max_joints)
         async with self._lock:
             assembly_id, deployment_id = self.store.add_request(body["name"], body, spec.settings.to_dict(), plant,
                                                                 requested_by, uncertainty, client)

@@ -1,6 +1,10 @@
 """The config_api's SQLite store: assemblies, deployments and their status, with schema migrations.
 
-Durable against kill -9: WAL journal, every change in one transaction, ``synchronous = FULL``.
+Durable against kill -9 (a crash of the service): WAL journal, every change in one transaction,
+``synchronous = NORMAL`` (a commit is in the WAL, in the operating system's hands, when it returns;
+no fsync per commit, which on a loaded disk can stall a request for 100 ms). A power loss or an
+operating-system crash leaves a consistent database too, but may undo the last commits before the
+WAL was synced (at its checkpoints): after a reboot the store may be back at an earlier deployment.
 A deployment goes ``computing`` (its design being made) -> ``pending`` (published with its design,
 waiting for the controller to report it running) -> ``active``; or ``failed``. The active one becomes ``superseded``
 when a newer one is confirmed; a pending one that a newer request overtakes is superseded too; one
@@ -147,7 +151,7 @@ class Store:
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA foreign_keys = ON")
         self._db.execute("PRAGMA journal_mode = WAL")
-        self._db.execute("PRAGMA synchronous = FULL")
+        self._db.execute("PRAGMA synchronous = NORMAL")
         self._db.execute("PRAGMA busy_timeout = 5000")
         self.migrate()
 

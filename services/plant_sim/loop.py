@@ -116,7 +116,7 @@ class SimPlant:
         self.stop = threading.Event()
         self._shown: SimRobot | None = None  # the robot whose states are on the bus
         self._q = self._qd = None  # its latest measured state
-        self._built = Recent()  # plants built, by inputs_digest: each deployment runs a fresh() one
+        self._built = Recent()  # plants built, by inputs_digest: a new one of the same is built like it
         networked = control == "networked"
         self.adapter = PlantAdapter(robot, accept=self._accept, watchdog_periods=default_spec.watchdog_periods,
                                     on_torque=self._lockstep_step if clock == "lockstep" and networked else None,
@@ -141,10 +141,9 @@ class SimPlant:
             return Accepted(current, watchdog_periods=plant_spec.watchdog_periods)
         digest = inputs_digest(spec.assembly, plant=key[1])
         built = self._built.get(digest)
+        plant = Plant(spec.assembly, plant_spec, like=built)
         if built is None:
-            built = Plant(spec.assembly, plant_spec)
-            self._built.put(digest, built)
-        plant = built.fresh()
+            self._built.put(digest, plant)
         robot = SimRobot(plant, key)
         tune_for_latency()
         self._log(f"running {spec.assembly.name!r} ({robot.plant.dof} joints) at {plant_spec.rate_hz:g} Hz, "
