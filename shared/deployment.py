@@ -17,6 +17,7 @@ import json
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass, fields, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -91,7 +92,7 @@ class DeploymentSpec:
     def period_s(self) -> float:
         return 1.0 / self.settings.rate_hz
 
-    @property
+    @cached_property
     def digest(self) -> str:
         return design_digest(self.assembly, self.settings, self.uncertainty)
 

@@ -14,6 +14,7 @@ import httpx
 import numpy as np
 import pytest
 
+import services.config_api.deployer as deployer_module
 import shared.control
 import shared.deployment
 from services.cli.deploy import describe
@@ -290,17 +291,19 @@ def test_a_stored_design_the_library_no_longer_matches_fails_after_a_restart(tmp
 
 def test_a_request_of_recent_inputs_reuses_the_design_and_a_changed_input_designs_anew(tmp_path, monkeypatch):
     """Redeploying an assembly with the inputs of a recent request (shared.deployment) publishes the
-    same design without a new Monte Carlo, equal to one made anew; a new uncertainty override or a
-    changed setting is designed again."""
+    same design without a new Monte Carlo (nor a new hold check), equal to one made anew; a new
+    uncertainty override or a changed setting is checked and designed again."""
     shared.deployment.forget_recent()
-    monte_carlos = []
-    real = shared.control.automatic_gains
+    monte_carlos, hold_checks = [], []
 
-    def counted(*args, **kwargs):
-        monte_carlos.append(1)
-        return real(*args, **kwargs)
+    def counted(calls, real):
+        def call(*args, **kwargs):
+            calls.append(1)
+            return real(*args, **kwargs)
+        return call
 
-    monkeypatch.setattr(shared.control, "automatic_gains", counted)
+    monkeypatch.setattr(shared.control, "automatic_gains", counted(monte_carlos, shared.control.automatic_gains))
+    monkeypatch.setattr(deployer_module, "hold_check", counted(hold_checks, deployer_module.hold_check))
     store, link = Store(tmp_path / "d.sqlite3"), RecordingLink()
     deployer = Deployer(store, link)
     fast = {"mc_samples": 200}
@@ -309,7 +312,7 @@ def test_a_request_of_recent_inputs_reuses_the_design_and_a_changed_input_design
         return [(await deployer.deploy(AssemblyIn(**PAPER_2, settings=s), "t"))[1] for s in settings]
 
     first, again = asyncio.run(requests(fast, fast))
-    assert len(monte_carlos) == 1 and again.id != first.id and again.status == "pending"
+    assert len(monte_carlos) == len(hold_checks) == 1 and again.id != first.id and again.status == "pending"
     assert again.design == first.design and again.summary == first.summary
     published = [decode(data, DeploymentMsg) for data, _ in link.published]
     assert [m.id for m in published] == [first.id, again.id] and published[1].design == first.design
@@ -319,7 +322,7 @@ def test_a_request_of_recent_inputs_reuses_the_design_and_a_changed_input_design
     assert json.dumps(fresh) == json.dumps(again.design) and len(monte_carlos) == 2
     deployer.set_uncertainty("improv", {"relative": {"mass": 0.2}}, "t")
     widened, tuned = asyncio.run(requests(fast, {**fast, "kappa_init": 30.0}))
-    assert len(monte_carlos) == 4
+    assert len(monte_carlos) == 4 and len(hold_checks) == 3
     digests = {r.design["digest"] for r in (first, widened, tuned)}
     assert len(digests) == 3 and {r.summary["design_digest"] for r in (first, widened, tuned)} == digests
     mass = first.summary["link_mass_kg"]

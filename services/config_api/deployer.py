@@ -21,7 +21,7 @@ import numpy as np
 
 from shared.assembly import assembly_from_dict
 from shared.control import Deployment
-from shared.deployment import DESIGN_VERSION, DeploymentSpec, build_deployment, deployment_spec, designed
+from shared.deployment import DESIGN_VERSION, DeploymentSpec, Recent, build_deployment, deployment_spec, designed
 from shared.errors import InputError
 from shared.feasibility import MAX_JOINTS, hold_check
 from shared.library import LIBRARIES_ROOT, with_uncertainty
@@ -73,18 +73,17 @@ def check_library(name: str, where: str = "assembly.library") -> None:
         raise InputError(where, f"{name!r} is not a library under deploy/libraries; known: {shipped_library_names()}")
 
 
-def checked(msg: DeploymentMsg, max_joints: int = MAX_JOINTS) -> tuple[DeploymentSpec, list[str]]:
+def checked(msg: DeploymentMsg) -> DeploymentSpec:
     """``deployment_spec(msg)`` of a request's draft message: the same checks as every receiver's,
     the InputError naming the field of the request (``settings.rate_hz``, not ``deployment 'request'
-    settings.rate_hz``); then whether it can hold itself (``hold_check``: its warnings)."""
+    settings.rate_hz``)."""
     try:
-        spec = deployment_spec(msg)
+        return deployment_spec(msg)
     except InputError as e:
         prefix = f"deployment {msg.id!r} "
         if e.where.startswith(prefix):
             raise InputError(e.where[len(prefix):], e.reason) from None
         raise
-    return spec, hold_check(spec.model, spec.settings, max_joints)
 
 
 def design_for(msg: DeploymentMsg) -> tuple[Deployment, dict]:
@@ -103,6 +102,7 @@ class Deployer:
         self._pending: Built | None = None
         self._active: Built | None = None
         self._named = scenario_trajectories()  # the named trajectories the controller knows
+        self._held = Recent()  # design digest -> hold_check's warnings (its refusals are not kept)
         link.on_diagnostics = self.diagnostics_arrived
         self._restore()
 
@@ -164,7 +164,7 @@ class Deployer:
         plant = dict(request.plant or {})  # {}: the plant's own spec
         draft = DeploymentMsg(id=_DRAFT, assembly=body, settings=dict(request.settings or {}), plant=plant,
                               uncertainty=uncertainty)
-        spec, holding = await asyncio.to_thread(checked, draft, self.max_joints)
+        spec, holding = await asyncio.to_thread(self._checked, draft)
         async with self._lock:
             assembly_id, deployment_id = self.store.add_request(body["name"], body, spec.settings.to_dict(), plant,
                                                                 requested_by, uncertainty, client)
@@ -183,6 +183,16 @@ class Deployer:
                 self._pending = Built(row, deployment.model)
             self.link.publish_deployment(self.message(row))
             return assembly_id, row
+
+    def _checked(self, draft: DeploymentMsg) -> tuple[DeploymentSpec, list[str]]:
+        """(a worker thread) ``checked(draft)`` and whether it can hold itself: ``hold_check``'s
+        warnings, those of a recent request of the same inputs reused."""
+        spec = checked(draft)
+        holding = self._held.get(spec.digest)
+        if holding is None:
+            holding = hold_check(spec.model, spec.settings, self.max_joints)
+            self._held.put(spec.digest, holding)
+        return spec, list(holding)
 
     def diagnostics_arrived(self, msg: Diagnostics) -> None:
         """On a Zenoh thread: the controller runs the pending deployment -> it is the active one;
