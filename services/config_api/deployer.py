@@ -2,9 +2,9 @@
 (``shared.deployment.deployment_spec``) and check that it can hold itself (``shared.feasibility``:
 refused beyond ``max_joints`` or when gravity exceeds a torque limit at rest, warned when it does
 elsewhere in the joint range: the summary's ``warnings``), store it, make its controller design once
-off the event loop (``designed``: the Monte Carlo gains; a request of the same inputs as a recent one reuses its model
-and design), store the design and publish the deployment with it, and follow
-the controller's diagnostics to know when it runs. One deployment request is handled at a time.
+off the event loop (``designed``: the Monte Carlo gains), store the design and publish the deployment with it, and follow
+the controller's diagnostics to know when it runs. One deployment request is handled at a time; one of the
+same inputs as a recent one reuses its model, hold check and design (``shared.deployment``).
 
 After a restart the stored design is published again as it was (no new Monte Carlo); a stored
 deployment whose design no longer matches its inputs (the library's files changed) is failed, and
