@@ -3,7 +3,8 @@
 refused beyond ``max_joints`` or when gravity exceeds a torque limit at rest, warned when it does
 elsewhere in the joint range: the summary's ``warnings``), store it, make its controller design once
 off the event loop (``designed``: the Monte Carlo gains), store the design and publish the deployment with it, and follow
-the controller's diagnostics to know when it runs. One deployment request is handled at a time.
+the controller's diagnostics to know when it runs. One deployment request is handled at a time; one of the
+same inputs as a recent one reuses its model, hold check and design (``shared.deployment``).
 
 After a restart the stored design is published again as it was (no new Monte Carlo); a stored
 deployment whose design no longer matches its inputs (the library's files changed) is failed, and
@@ -20,7 +21,7 @@ import numpy as np
 
 from shared.assembly import assembly_from_dict
 from shared.control import Deployment
-from shared.deployment import DESIGN_VERSION, DeploymentSpec, build_deployment, deployment_spec, designed
+from shared.deployment import DESIGN_VERSION, DeploymentSpec, Recent, build_deployment, deployment_spec, designed
 from shared.errors import InputError
 from shared.feasibility import MAX_JOINTS, hold_check
 from shared.library import LIBRARIES_ROOT, with_uncertainty
@@ -85,10 +86,10 @@ def checked(msg: DeploymentMsg) -> DeploymentSpec:
         raise
 
 
-def design_for(msg: DeploymentMsg, like: DeploymentSpec | None = None) -> tuple[Deployment, dict]:
+def design_for(msg: DeploymentMsg) -> tuple[Deployment, dict]:
     """The deployment and the design of the message to publish, parsed as its receivers will parse
-    it (the model of ``like``, its checked draft, reused); InputError if it cannot be designed."""
-    return designed(deployment_spec(msg, like))
+    it (the model of its checked draft reused); InputError if it cannot be designed."""
+    return designed(deployment_spec(msg))
 
 
 class Deployer:
@@ -101,6 +102,7 @@ class Deployer:
         self._pending: Built | None = None
         self._active: Built | None = None
         self._named = scenario_trajectories()  # the named trajectories the controller knows
+        self._held = Recent()  # design digest -> hold_check's warnings (its refusals are not kept)
         link.on_diagnostics = self.diagnostics_arrived
         self._restore()
 
@@ -162,14 +164,13 @@ class Deployer:
         plant = dict(request.plant or {})  # {}: the plant's own spec
         draft = DeploymentMsg(id=_DRAFT, assembly=body, settings=dict(request.settings or {}), plant=plant,
                               uncertainty=uncertainty)
-        spec = await asyncio.to_thread(checked, draft)
-        holding = await asyncio.to_thread(hold_check, spec.model, spec.settings, self.max_joints)  # can it hold itself?
+        spec, holding = await asyncio.to_thread(self._checked, draft)
         async with self._lock:
             assembly_id, deployment_id = self.store.add_request(body["name"], body, spec.settings.to_dict(), plant,
                                                                 requested_by, uncertainty, client)
             try:  # the message as it will be published, designed once for every receiver
                 deployment, design = await asyncio.to_thread(
-                    design_for, self.message(self.store.deployment(deployment_id)), spec)
+                    design_for, self.message(self.store.deployment(deployment_id)))
             except Exception as e:  # InputError (422), or a numerical failure of the design (500)
                 self.store.mark_failed(deployment_id, str(e) if isinstance(e, InputError) else
                                        f"the design failed: {type(e).__name__}: {e}")
@@ -182,6 +183,16 @@ class Deployer:
                 self._pending = Built(row, deployment.model)
             self.link.publish_deployment(self.message(row))
             return assembly_id, row
+
+    def _checked(self, draft: DeploymentMsg) -> tuple[DeploymentSpec, list[str]]:
+        """(a worker thread) ``checked(draft)`` and whether it can hold itself: ``hold_check``'s
+        warnings, those of a recent request of the same inputs reused."""
+        spec = checked(draft)
+        holding = self._held.get(spec.digest)
+        if holding is None:
+            holding = hold_check(spec.model, spec.settings, self.max_joints)
+            self._held.put(spec.digest, holding)
+        return spec, list(holding)
 
     def diagnostics_arrived(self, msg: Diagnostics) -> None:
         """On a Zenoh thread: the controller runs the pending deployment -> it is the active one;
