@@ -25,7 +25,7 @@ from typing import Callable, Protocol, Sequence
 import zenoh
 
 from services import bus, stages
-from services.runtime import LimitedLog, tune_for_latency
+from services.runtime import LimitedLog, leave_realtime, tune_for_latency
 from shared.cycle import ControlCycle, prepare
 from shared.deployment import DeploymentSpec, build_deployment, deployment_spec
 from shared.errors import InputError
@@ -190,6 +190,7 @@ class CycleHost:
         self._posted.set()
 
     def _build_loop(self) -> None:
+        leave_realtime()
         while not self.stop.is_set():
             data = self._deployments.take(timeout=0.1)
             if data is not None:

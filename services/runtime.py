@@ -24,6 +24,14 @@ def tune_for_latency() -> None:
     gc.freeze()
 
 
+def leave_realtime() -> None:
+    """The calling thread under the normal scheduler: a background thread of a real-time service (a
+    deployment build) inherits its SCHED_FIFO, and would then hold its CPU from the service's loop
+    and from everything else on that CPU (config_api answering the POST) until it finishes."""
+    if hasattr(os, "SCHED_OTHER") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # Linux: 0 is this thread
+
+
 def request_cpu_latency(limit_us: int) -> int | None:
     """A PM QoS request that no CPU of the machine enters an idle state whose exit takes longer than
     ``limit_us`` µs, held while the returned file descriptor is open (``os.close`` ends it; so does

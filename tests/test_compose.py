@@ -18,7 +18,7 @@ import pytest
 
 from services.compose import (Stack, StackError, highest_rt_priority, load_compose, lowest_cpu_latency,
                               realtime_threads, substitute)
-from services.runtime import CPU_LATENCY_DEVICE, request_cpu_latency
+from services.runtime import CPU_LATENCY_DEVICE, leave_realtime, request_cpu_latency
 from shared.errors import InputError
 from stacks import COMPOSE, gone
 from waiting import wait_for
@@ -168,6 +168,23 @@ def fifo_permitted() -> bool:
     """Whether this machine lets a process take SCHED_FIFO (tried in a throwaway one)."""
     code = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))"
     return subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
+
+
+def test_a_background_thread_leaves_sched_fifo_and_the_loop_keeps_it():
+    seen = {}
+
+    def background() -> None:
+        seen["before"] = os.sched_getscheduler(0)
+        leave_realtime()
+        seen["after"] = os.sched_getscheduler(0)
+
+    with realtime_threads(50) as granted:
+        thread = threading.Thread(target=background)
+        thread.start()
+        thread.join()
+        loop_policy = os.sched_getscheduler(0)
+    assert seen == {"before": os.SCHED_FIFO if granted else os.SCHED_OTHER, "after": os.SCHED_OTHER}
+    assert loop_policy == (os.SCHED_FIFO if granted else os.SCHED_OTHER)  # only the calling thread changed
 
 
 def test_rt_priority_runs_a_service_and_its_later_threads_under_sched_fifo(tmp_path):
