@@ -4,7 +4,7 @@ each following its named trajectory for ``--minutes``, under a concurrent burst 
 
 Reports per robot: control cycles, missed deadlines, the controller's loop latency p99 (its window)
 and the largest one over the run, state->command latency max and lost commands as a bench subscriber
-sees them (robot A), drops by reason, fault flags seen, and how many state timeouts came right after
+sees them (robot A), drops by reason, flags raised (from the diagnostics' counts), and how many state timeouts came right after
 a stall of the machine itself (bench/stalls.py: ``host_stalls``); per service: RSS at start (after
 warm-up) and end; per request kind: count, status codes, errors and the latency p99. ``healthy``
 says whether nothing died, no state timeout fired, under 0.1 % of commands were lost in transport
@@ -35,7 +35,7 @@ from services.compose import Stack, free_port, highest_rt_priority, realtime_thr
 from shared.control import ControlSettings
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand, decode
+from shared.messages import Diagnostics, JointState, TorqueCommand, decode, flags_raised
 
 WARMUP_S = 3.0
 RSS_GROWTH_MB = 20.0
@@ -61,7 +61,7 @@ def rss_mb(pid: int) -> float | None:
 
 
 class Watch:
-    """One robot's bus traffic, as the bench sees it: diagnostics (latest, flags seen, max loop p99)
+    """One robot's bus traffic, as the bench sees it: diagnostics (latest, flags raised, max loop p99)
     and, if ``stamp``, state->command latency per seq. A state and its command come over different
     links, so either may be seen first: a command before its state answers it too."""
 
@@ -74,7 +74,7 @@ class Watch:
         self.recording = False
         self.states = self.answered = 0
         self.max_latency_s = 0.0
-        self.timeouts_at: list[float] = []  # monotonic arrival of each diagnostics flagging a state timeout
+        self.timeouts_at: list[float] = []  # monotonic arrival of the diagnostics counting each state timeout
         self._waiting: dict[int, float] = {}  # seq -> arrival of a state not answered yet
         self._early: dict[int, float] = {}  # seq -> arrival of a command seen before its state
         self._subs = [session.declare_subscriber(keys.diagnostics, self._diagnostics)]
@@ -85,12 +85,11 @@ class Watch:
     def _diagnostics(self, sample) -> None:
         d = decode(sample.payload.to_bytes(), Diagnostics)
         with self._lock:
-            self.last = d
+            raised, self.last = flags_raised(self.last, d), d
             if self.recording:
-                self.flags.update(d.flags)
+                self.flags.update(raised)
                 self.max_loop_p99_us = max(self.max_loop_p99_us, d.loop_us_p99)
-                if "state_timeout" in d.flags:
-                    self.timeouts_at.append(time.monotonic())
+                self.timeouts_at += [time.monotonic()] * raised.get("state_timeout", 0)
 
     def _state(self, sample) -> None:
         t = time.perf_counter()

@@ -22,7 +22,9 @@ service and the offline simulation both run it, state by state.
   mode "fault", flag "state_timeout", no command. The first valid state recovers: fresh integral
   and tuner, hold at its position, then a named trajectory that was running restarts.
 - Diagnostics: mode, kappa, rho, tracking error, latency p50/p99 over the last LATENCY_WINDOW
-  commands, missed deadlines (realtime clock only), rate-limited cycles, drop counts, flags.
+  commands, missed deadlines (realtime clock only), drop counts, and flags: the cycle's events
+  (``flag``) and the controller step's flags (once per cycle raising them), counted since start
+  (``flag_counts``: a lost diagnostics sample loses none) and listed when raised since the last one.
 """
 from __future__ import annotations
 
@@ -108,13 +110,13 @@ class ControlCycle:
         self.active: Active | None = None
         self.cycles = 0
         self.missed_deadlines = 0
-        self.rate_limited = 0  # cycles whose command the torque-rate limit changed
         self.trips = 0  # state watchdog trips
         self.dropped: dict[str, int] = {}
         self.notes: list[tuple[str, str]] = []  # (kind, text) for the service to log, oldest first
         self.latency_s = np.zeros(LATENCY_WINDOW)
         self.latency_count = 0
-        self._events: set[str] = set()  # flags raised since the last diagnostics
+        self.flag_counts: dict[str, int] = {}  # how often each flag was raised since start
+        self._reported: dict[str, int] = {}  # flag_counts at the last diagnostics
         self._accepted = frozenset()  # deployment ids whose states the active deployment serves
         self._ready: Active | None = None  # built, waiting for the next cycle boundary
         self._motion = None  # (Active, mode, trajectory | None, request | None), applied at the next state
@@ -139,7 +141,12 @@ class ControlCycle:
 
     # -- inputs other than states --------------------------------------------------------------
     def flag(self, name: str) -> None:
-        self._events.add(name)
+        self.flag_counts[name] = self.flag_counts.get(name, 0) + 1
+
+    @property
+    def rate_limited(self) -> int:
+        """Cycles whose command the torque-rate limit changed."""
+        return self.flag_counts.get("rate_limited", 0)
 
     def drop(self, reason: str, count: int = 1) -> None:
         self.dropped[reason] = self.dropped.get(reason, 0) + count
@@ -291,8 +298,8 @@ class ControlCycle:
             raise RuntimeError(f"controller produced an invalid torque {result.tau}: {e}") from None  # never sent
         if timer:
             self.step_s, self.guard_s = t1 - t0, timer() - t1
-        if "rate_limited" in result.diagnostics.flags:
-            self.rate_limited += 1
+        for name in result.diagnostics.flags:
+            self.flag(name)
         self._last_tau = tau
         self.last_command = TorqueCommand(state.seq, tau, active.id)
         self.cycles += 1
@@ -390,8 +397,9 @@ class ControlCycle:
         return float(p50 * 1e6), float(p99 * 1e6)
 
     def diagnostics(self) -> Diagnostics:
-        """The diagnostics message now; the flags raised since the last call are reported once."""
-        active, events, self._events = self.active, self._events, set()
+        """The diagnostics message now: the flag counts since start, and the flags raised since the last call."""
+        active, counts, reported = self.active, dict(self.flag_counts), self._reported
+        self._reported = counts
         d = self.step.diagnostics if self.step is not None else None
         p50, p99 = self.latency_percentiles_us()
         q, q_d = list(map(float, self.q)), list(map(float, self.q_d))
@@ -401,6 +409,7 @@ class ControlCycle:
             rho_norm=d.rho_norm if d else 0.0, psd_max=d.psd_max if d else None,
             error_norm=d.error_norm if d else 0.0, loop_us_p50=p50, loop_us_p99=p99,
             missed_deadlines=self.missed_deadlines, cycles=self.cycles, dropped=dict(self.dropped),
-            flags=sorted(events | set(d.flags if d else ())), dof=active.model.dof if active else 0,
+            flags=sorted(name for name, n in counts.items() if n != reported.get(name, 0)),
+            dof=active.model.dof if active else 0,
             q=q if len(q) == len(q_d) else [], q_d=q_d if len(q) == len(q_d) else [],
-            rate_limited=self.rate_limited, xi_bound=d.xi_bound if d else 0.0)
+            rate_limited=self.rate_limited, xi_bound=d.xi_bound if d else 0.0, flag_counts=counts)

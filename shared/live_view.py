@@ -85,7 +85,7 @@ DIAGNOSTICS = _json_channel("/diagnostics", "mrrctl.view.Diagnostics", "the cont
     "one_plus_rho_norm": _NUMBER, "psd_max": _OPTIONAL_NUMBER, "psd_band_min": _OPTIONAL_NUMBER,
     "psd_band_max": _OPTIONAL_NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
     "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT}, "dropped_total": _COUNT,
-    "rate_limited": _COUNT, "flags": _NAMES})
+    "rate_limited": _COUNT, "flags": _NAMES, "flag_counts": {"type": "object", "additionalProperties": _COUNT}})
 _OPTIONAL_STRING, _OPTIONAL_COUNT = {"type": ["string", "null"]}, {"type": ["integer", "null"], "minimum": 0}
 TOPOLOGY = _json_channel("/topology", "mrrctl.view.Topology", "the chain the plant detects (seq 0: none yet), "
                          "what config_api made of it, the one pending acceptance and the policy (null: config_api "
@@ -261,7 +261,8 @@ class LiveView:
             "one_plus_rho_norm": 1.0 + msg.rho_norm, "psd_max": msg.psd_max, "psd_band_min": band[0],
             "psd_band_max": band[1], "loop_us_p50": msg.loop_us_p50, "loop_us_p99": msg.loop_us_p99,
             "missed_deadlines": msg.missed_deadlines, "cycles": msg.cycles, "dropped": msg.dropped,
-            "dropped_total": sum(msg.dropped.values()), "rate_limited": msg.rate_limited, "flags": msg.flags},
+            "dropped_total": sum(msg.dropped.values()), "rate_limited": msg.rate_limited, "flags": msg.flags,
+            "flag_counts": msg.flag_counts},
             DIAGNOSTICS.topic), t)]
 
 

@@ -2,7 +2,8 @@
 
 ``encode(msg)`` packs a message dataclass; ``decode(data, MessageClass, dof)`` unpacks and validates
 size, well-formedness, version, type, every field's type, array lengths and finiteness, raising
-``InputError("message <type>", "<field>: what is wrong")``.
+``InputError("message <type>", "<field>: what is wrong")``. A field added later is optional on the wire
+(absent: its default), so that version 1 readers and writers still agree; a change they could not read bumps VERSION.
 """
 from __future__ import annotations
 
@@ -91,6 +92,20 @@ class Diagnostics:
     q_d: list[float]  # desired, last cycle
     rate_limited: int = 0  # cycles whose command the torque-rate limit changed (optional on the wire)
     xi_bound: float = 0.0  # eq. 22 at the last cycle: the ultimate bound on ||xi|| (optional on the wire)
+    # how often each flag was raised since the controller started (optional on the wire: {}); ``flags`` lists
+    # those raised since its previous sample, so a lost sample loses them there but not here (``flags_raised``)
+    flag_counts: dict[str, int] = field(default_factory=dict)
+
+
+def flags_raised(before: Diagnostics | None, after: Diagnostics) -> dict[str, int]:
+    """How often each flag was raised between two diagnostics samples of one controller, from their
+    ``flag_counts`` (whatever samples in between were lost); a count below the earlier one: the controller
+    restarted (counting from 0). With no earlier sample: the flags ``after`` lists, once each."""
+    if before is None:
+        return dict.fromkeys(after.flags, 1)
+    was = before.flag_counts
+    raised = {name: n - was.get(name, 0) if n >= was.get(name, 0) else n for name, n in after.flag_counts.items()}
+    return {name: k for name, k in raised.items() if k}
 
 
 @dataclass(frozen=True)
@@ -240,7 +255,8 @@ def _optional(check):
 
 
 def _defaulted(check, default):
-    """A field that may be absent on the wire (added after v1 without breaking it): absent -> ``default``."""
+    """A field that may be absent on the wire (added after v1 without breaking it): absent -> ``default``
+    (a value, or a factory of a fresh one for a mutable default)."""
     def defaulted(v, path):
         return check(v, path)
     defaulted.default = default  # decode fills it in for an absent field
@@ -343,7 +359,8 @@ _SPECS = {
         ("rho_norm", _float), ("psd_max", _optional(_float)), ("error_norm", _float), ("loop_us_p50", _float),
         ("loop_us_p99", _float), ("missed_deadlines", _count), ("cycles", _count), ("dropped", _counts),
         ("flags", _strings), ("dof", _joint_count), ("q", _joint_values), ("q_d", _joint_values),
-        ("rate_limited", _defaulted(_count, 0)), ("xi_bound", _defaulted(_float, 0.0))), ("q", "q_d"),
+        ("rate_limited", _defaulted(_count, 0)), ("xi_bound", _defaulted(_float, 0.0)),
+        ("flag_counts", _defaulted(_counts, dict))), ("q", "q_d"),
         check=_check_diagnostics),
     ResumeRequest: _Spec("resume_request", (("reason", _defaulted(_str, "")),), ()),
     Topology: _Spec("topology", (("seq", _count), ("time", _float), ("library", _library_name),
@@ -414,7 +431,7 @@ def decode(data: bytes, expected: type, dof: int | None = None):
     try:
         for name, check in spec.fields:
             if name not in raw and hasattr(check, "default"):
-                values[name] = check.default
+                values[name] = check.default() if callable(check.default) else check.default
                 continue
             value = raw.get(name)
             if value is None and not getattr(check, "accepts_none", False):

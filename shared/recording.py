@@ -57,7 +57,8 @@ SCHEMAS = {
         "error_norm": _NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
         "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT},
         "flags": {"type": "array", "items": _STRING}, "dof": {"type": "integer", "minimum": 1},
-        "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT, "xi_bound": _NUMBER}),
+        "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT, "xi_bound": _NUMBER,
+        "flag_counts": {"type": "object", "additionalProperties": _COUNT}}),
 }
 _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnostics"}
 
@@ -189,7 +190,8 @@ def record_run(recorder: Recorder, result: SimulationResult, plant: Plant, spec:
     every = max(1, int(round(result.rate_hz / OFFLINE_DIAGNOSTICS_HZ)))
     step_us = 1e6 * result.wall_s / steps if steps else 0.0
     plant.reset(result.q_d[0])
-    limited = np.cumsum(result.rate_limited)  # rate-limited cycles so far
+    counts = {"rate_limited": np.cumsum(result.rate_limited), "saturated": np.cumsum(result.saturated)}  # so far
+    reported: dict[str, int] = {}  # the counts of the previous diagnostics
     for k in range(steps):
         t = float(result.t[k])
         log_t = start + t
@@ -201,16 +203,16 @@ def record_run(recorder: Recorder, result: SimulationResult, plant: Plant, spec:
         recorder.command(TorqueCommand(k + 1, result.tau[k], deployment_id), log_t, robot)
         if k % every == 0:
             updates = np.flatnonzero(result.tuner_t <= t)
+            now = {f: int(c[k]) for f, c in counts.items() if c[k]}
+            raised, reported = sorted(f for f, n in now.items() if n != reported.get(f, 0)), now
             recorder.diagnostics(Diagnostics(
                 time=t, deployment_id=deployment_id, mode="trajectory", kappa_c=float(result.kappa_c[k]),
                 kappa_eff=float(result.kappa_eff[k]), rho_norm=float(result.rho_norm[k]),
                 psd_max=float(result.psd_max[updates[-1]]) if updates.size else None,
                 error_norm=float(np.linalg.norm(result.e[k])), loop_us_p50=step_us, loop_us_p99=step_us,
-                missed_deadlines=0, cycles=k + 1, dropped={},
-                flags=[f for f, on in (("rate_limited", result.rate_limited[k]), ("saturated", result.saturated[k]))
-                       if on],
+                missed_deadlines=0, cycles=k + 1, dropped={}, flags=raised,
                 dof=len(result.joint_names), q=q.tolist(), q_d=result.q_d[k].tolist(),
-                rate_limited=int(limited[k])), log_t, robot)
+                rate_limited=now.get("rate_limited", 0), flag_counts=now), log_t, robot)
         plant.step(result.tau[k])
     return robot
 

@@ -18,7 +18,7 @@ from services.controller.loop import ControllerService
 from shared.assembly import load_assembly
 from shared.cycle import SETTLE_S
 from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand, TrajectoryRequest, encode
+from shared.messages import Diagnostics, JointState, TorqueCommand, TrajectoryRequest, encode, flags_raised
 from shared.model import build_model
 from shared.trajectory import rest_configuration
 from stacks import STALL_TOLERANT, PrivateBus, scenario_deployment
@@ -93,7 +93,7 @@ def test_after_the_watchdog_recovers_the_named_trajectory_runs_again(rig):
     wait_for(lambda: rig.answered() and rig.service.cycle.mode == "trajectory", "the named trajectory running")
     silent = rig.put_at  # no more states: the watchdog thread trips TIMEOUT_S after the last one arrived
     at, fault = rig.fault(silent)
-    assert "state_timeout" in fault.flags and fault.deployment_id == "dep-w"
+    assert fault.flag_counts["state_timeout"] == 1 and fault.deployment_id == "dep-w"
     assert at - silent >= TIMEOUT_S
     rig.restart_plant("dep-w")  # a restarted plant: seq and time from the start again
     assert rig.answered().seq == 1 and rig.service.cycle.mode == "hold"
@@ -102,7 +102,7 @@ def test_after_the_watchdog_recovers_the_named_trajectory_runs_again(rig):
         assert rig.service.cycle.mode == "hold"
     wait_for(lambda: rig.answered() and rig.service.cycle.mode == "trajectory", "the trajectory resumed")
     assert rig.service.cycle.request == TrajectoryRequest("named", "paper")
-    assert any("state_recovered" in d.flags for d in rig.diagnostics.items)
+    wait_for(lambda: rig.diagnostics.last(lambda d: flags_raised(fault, d).get("state_recovered")), "the recovery flag")
 
 
 def test_an_exception_in_the_cycle_faults_the_service_until_the_next_deployment(rig, capsys):
@@ -160,7 +160,7 @@ def test_the_watchdog_pauses_while_another_robot_is_built(rig, monkeypatch):
     rig.restart_plant("dep-b", "paper-2")
     assert rig.answered().tau.size == 6
     at, fault = rig.fault(rig.put_at)  # the new robot's states stop: the watchdog is armed again
-    assert "state_timeout" in fault.flags and at - rig.put_at >= TIMEOUT_S and rig.service.cycle.trips == 1
+    assert fault.flag_counts["state_timeout"] == 1 and at - rig.put_at >= TIMEOUT_S and rig.service.cycle.trips == 1
 
 
 @pytest.mark.parametrize("rig", ["realtime", "lockstep"], indirect=True)

@@ -9,7 +9,7 @@ from shared.assembly import load_assembly
 from shared.cycle import SETTLE_S, STREAM_TIMEOUT_S, ControlCycle, prepare
 from shared.deployment import build_deployment, deployment_spec
 from shared.errors import InputError
-from shared.messages import DeploymentMsg, JointState, ReferenceSetpoint, TrajectoryRequest
+from shared.messages import DeploymentMsg, JointState, ReferenceSetpoint, TrajectoryRequest, flags_raised
 from shared.motion import scenario_trajectories
 from shared.trajectory import rest_configuration
 
@@ -140,6 +140,26 @@ def test_the_watchdog_fires_without_states_and_the_next_state_recovers_then_resu
     assert run.cycle.mode == "trajectory" and run.cycle.request.name == "paper"
 
 
+def test_a_flag_listed_by_a_lost_diagnostics_sample_is_counted_in_the_next(paper5, named):
+    """A sample lists the flags raised since the previous one, once; its counts since start show them to an
+    observer that lost that sample (the bus may drop one under load) in any later one."""
+    run = Run(fresh(paper5), named)
+    run.cycle_once()
+    seen = run.cycle.diagnostics()  # the last sample the observer received
+    for _ in range(2):
+        assert run.cycle.check_watchdog(run.t + paper5.state_timeout_s)[0]
+        run.seq, run.t = 0, run.t + 1.0  # the plant is back
+        run.cycle_once()
+    lost = run.cycle.diagnostics()  # dropped on the bus
+    assert {"state_timeout", "state_recovered"} <= set(lost.flags)
+    run.cycle_once()
+    received = run.cycle.diagnostics()
+    assert not {"state_timeout", "state_recovered"} & set(received.flags)  # listed once, in the lost one
+    raised = flags_raised(seen, received)
+    assert raised["state_timeout"] == raised["state_recovered"] == 2 == received.flag_counts["state_timeout"]
+    assert flags_raised(lost, received).get("state_timeout") is None
+
+
 def test_the_watchdog_pauses_while_another_robot_loads_and_rearms_when_it_is_refused(paper5, named):
     run = Run(fresh(paper5), named)
     run.cycle_once()
@@ -193,7 +213,7 @@ def test_the_torque_rate_limit_binds_is_counted_and_reaches_the_tuner(panda, nam
         assert np.all(np.abs(cmd.tau) <= panda.model.limits.torque)
         previous = cmd.tau
     d = run.cycle.diagnostics()
-    assert d.rate_limited == run.cycle.rate_limited > 0 and "rate_limited" in d.flags
+    assert d.rate_limited == run.cycle.rate_limited == d.flag_counts["rate_limited"] > 0 and "rate_limited" in d.flags
     step = run.cycle.step
     assert "rate_limited" in step.diagnostics.flags
     # the robust torque reported (and pushed to the tuner) is the part of the command applied

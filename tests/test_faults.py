@@ -18,7 +18,7 @@ from services.compose import free_port
 from services.controller.loop import ControllerService
 from shared.assembly import load_assembly
 from shared.keys import robot_keys
-from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode
+from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode, flags_raised
 from shared.model import build_model
 from stacks import ROOT, STALL_TOLERANT, anchored_session, scenario_deployment, service_processes
 from waiting import Collector, Recorder, wait_for, wait_http
@@ -98,7 +98,7 @@ def test_plant_killed_then_restarted(stack, probe):
         wait_for(faults_after_kill, "the fault")
         last_state = max(t for t, s in states.timed() if s.deployment_id == "dep-f")
         first_fault, fault = next((t, d) for t, d in faults_after_kill() if t >= last_state)
-        assert "state_timeout" in fault.flags and fault.deployment_id == "dep-f"
+        assert flags_raised(before, fault).get("state_timeout") and fault.deployment_id == "dep-f"
         detection = first_fault - last_state
         probe.stop()
         watchdog = CONTROLLER_WATCHDOG_PERIODS * PERIOD_S
@@ -118,7 +118,7 @@ def test_plant_killed_then_restarted(stack, probe):
         recovered = wait_for(lambda: diags.last(lambda d: d.mode == "hold" and d.cycles > fault.cycles + 500),
                              "control with the restarted plant")
         assert recovered.deployment_id == "dep-f" and recovered.error_norm < 0.01
-        assert any("state_recovered" in d.flags for t, d in diags.timed() if t > restarted)
+        assert flags_raised(fault, recovered).get("state_recovered")
         assert _check_rate_limited(commands.timed(), "dep-f") > before.cycles
         # the command stream around the restart: the first commands ramp (no spike from the old posture)
         after = [c for t, c in commands.timed() if t > restarted]
@@ -203,7 +203,8 @@ def test_config_api_killed_control_continues(stack, tmp_path):
     assert gaps.max() < STALL_TOLERANT["watchdog_periods"] * PERIOD_S, gaps.max()
     later = [d for t, d in diags.timed() if t > killed]
     assert later and all(d.mode == "hold" and d.deployment_id == dep_id for d in later)
-    assert not any("state_timeout" in d.flags for d in later)
+    at_kill = next(d for t, d in reversed(diags.timed()) if t <= killed)
+    assert not flags_raised(at_kill, later[-1]).get("state_timeout")
     assert later[-1].cycles - before.cycles > 0.5 * 2.0 * RATE_HZ  # the loop kept cycling (loaded machine)
 
 
@@ -235,7 +236,7 @@ def test_failed_build_keeps_the_previous_deployment():
             loop.build(encode(msg))
             command = answered("dep-good")
             assert loop.cycle.active.id == "dep-good" and command.deployment_id == "dep-good"
-        assert "deployment_rejected" in loop.cycle.diagnostics().flags
+        assert loop.cycle.flag_counts["deployment_rejected"] == 2
         dropped = loop.cycle.dropped.get("deployment", 0)
         session.put(keys.state, encode(JointState(seq[0] + 1, 1.0, np.zeros(n), np.zeros(n), "dep-half")))
         wait_for(lambda: loop.cycle.dropped.get("deployment", 0) == dropped + 1,

@@ -17,7 +17,7 @@ from shared.assembly import load_assembly
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import (MAX_BYTES, Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand,
-                             TrajectoryRequest, decode, encode)
+                             TrajectoryRequest, decode, encode, flags_raised)
 
 ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 
@@ -25,7 +25,8 @@ ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 def _diagnostics(**kw) -> Diagnostics:
     d = dict(time=1.5, deployment_id="d1", mode="trajectory", kappa_c=2.0, kappa_eff=1.5, rho_norm=0.3,
              psd_max=None, error_norm=1e-3, loop_us_p50=80.0, loop_us_p99=200.0, missed_deadlines=0, cycles=10,
-             dropped={"dof": 1}, flags=["reference_out_of_limits"], dof=2, q=[0.1, 0.2], q_d=[0.0, 0.3])
+             dropped={"dof": 1}, flags=["reference_out_of_limits"], dof=2, q=[0.1, 0.2], q_d=[0.0, 0.3],
+             flag_counts={"reference_out_of_limits": 3, "state_timeout": 1})
     d.update(kw)
     return Diagnostics(**d)
 
@@ -46,7 +47,7 @@ SAMPLES = [
     TrajectoryRequest("named", name="paper"),
     TrajectoryRequest("move", target=[0.1, 0.2, 0.3], duration_s=2.0),
     _diagnostics(),
-    _diagnostics(psd_max=0.7, mode="fault", flags=[], dropped={}),
+    _diagnostics(psd_max=0.7, mode="fault", flags=[], dropped={}, flag_counts={}),
     _diagnostics(mode="idle", deployment_id="", dof=0, q=[], q_d=[]),  # before any deployment
     DeploymentMsg("dep-2", load_assembly("paper-5").to_dict(), {"rate_hz": 500.0}, {}, 1700000000.0),
 ]
@@ -197,12 +198,33 @@ def test_trajectory_target_length_checked_against_dof():
     ({"q": [], "q_d": [0.0, 1.0]}, "q_d: length 2 differs from q (0)"),
     ({"dropped": {"dof": -1}}, "dropped.dof: must be a non-negative integer"),
     ({"flags": ["ok", 3]}, "flags[1]: must be a string"),
+    ({"flag_counts": {"state_timeout": -1}}, "flag_counts.state_timeout: must be a non-negative integer"),
+    ({"flag_counts": {"state_timeout": 1.5}}, "flag_counts.state_timeout: must be a non-negative integer"),
+    ({"flag_counts": ["state_timeout"]}, "flag_counts: must be a map of name -> count, got list"),
     ({"kappa_c": math.nan}, "kappa_c: must be finite"),
 ])
 def test_diagnostics_checks(kw, words):
     with pytest.raises(InputError) as e:
         decode(encode(_diagnostics(**kw)), Diagnostics)
     assert words in str(e.value)
+
+
+def test_diagnostics_without_flag_counts_as_an_older_controller_sends_them():
+    """flag_counts is optional on the wire (added within version 1): absent -> {}, a fresh map each time."""
+    wire = _wire(_diagnostics())
+    del wire["flag_counts"]
+    a, b = decode(_bad(wire), Diagnostics), decode(_bad(wire), Diagnostics)
+    assert a.flag_counts == {} and a.flag_counts is not b.flag_counts and a.flags == ["reference_out_of_limits"]
+
+
+def test_flags_raised_between_two_samples_from_their_counts():
+    before = _diagnostics(flags=[], flag_counts={"state_timeout": 2, "deployment_rejected": 1})
+    after = _diagnostics(flags=[], flag_counts={"state_timeout": 4, "deployment_rejected": 1, "trajectory_refused": 1})
+    assert flags_raised(before, after) == {"state_timeout": 2, "trajectory_refused": 1}  # flags of neither list them
+    assert flags_raised(after, after) == {}
+    restarted = _diagnostics(flags=["state_timeout"], flag_counts={"state_timeout": 1})  # counting from 0 again
+    assert flags_raised(after, restarted) == {"state_timeout": 1}
+    assert flags_raised(None, after) == {} and flags_raised(None, restarted) == {"state_timeout": 1}  # no earlier one
 
 
 def test_unknown_message_class_refused():

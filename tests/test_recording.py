@@ -38,7 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def _diagnostics(t: float, psd) -> Diagnostics:
     return Diagnostics(time=t, deployment_id="d1", mode="trajectory", kappa_c=40.0 + t, kappa_eff=41.0, rho_norm=0.5,
                        psd_max=psd, error_norm=1e-3 * t, loop_us_p50=80.0, loop_us_p99=150.0, missed_deadlines=0,
-                       cycles=int(t * 500), dropped={"dof": 2}, flags=["saturated"], dof=2, q=[0.1, t], q_d=[0.2, t])
+                       cycles=int(t * 500), dropped={"dof": 2}, flags=["saturated"], dof=2, q=[0.1, t], q_d=[0.2, t],
+                       flag_counts={"saturated": int(t * 100)})
 
 
 def _read(path: Path) -> dict:
@@ -225,6 +226,8 @@ def test_mrrctl_sim_record_holds_each_run_as_the_bus_would(tmp_path, capsys):
                                    rtol=1e-12)
         np.testing.assert_array_equal([d["kappa_c"] for d in diagnostics], r.kappa_c[::10])
         assert all(d["deployment_id"] == f"paper-5/{r.controller}" for d in diagnostics)
+        for flag in ("rate_limited", "saturated"):  # counted over every cycle, not only the recorded ones
+            assert [d["flag_counts"].get(flag, 0) for d in diagnostics] == np.cumsum(getattr(r, flag))[::10].tolist()
     # the live view's channels: the runs one after another, each deployed; the transforms at each
     # joint state's time are the URDF's kinematics at its position; the diagnostics carry the run's band
     descriptions = records["/robot_description"]

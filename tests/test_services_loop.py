@@ -16,7 +16,7 @@ from waiting import RECORDERS, TIMEOUT_S, Recorder, wait_for
 from shared.assembly import load_assembly
 from shared.keys import robot_keys
 from shared.messages import (Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand,
-                             TrajectoryRequest, encode)
+                             TrajectoryRequest, encode, flags_raised)
 from shared.model import build_model
 from shared.motion import named_trajectory, scenario_trajectories
 from shared.simulation import run as simulate
@@ -231,13 +231,14 @@ def test_streamed_reference_followed_and_out_of_limit_refused(stack, session):
     # the stream stopped: back to holding where it ended
     fallback = _diag_of(diags, "dep-s", "hold", min_time=followed.time)
     np.testing.assert_allclose(fallback.q_d, target, atol=1e-12)
-    assert any("stream_timeout" in d.flags for d in diags.items)
+    assert flags_raised(followed, fallback).get("stream_timeout")
 
     beyond = target.copy()
     beyond[1] = limits.position_upper[1] + 0.1
     for seq in range(5):
         publisher.put(encode(ReferenceSetpoint(seq, beyond, zero, zero)))
-    refused = wait_for(lambda: diags.last(lambda d: "reference_out_of_limits" in d.flags), "the refusal flag")
+    refused = wait_for(lambda: diags.last(lambda d: flags_raised(fallback, d).get("reference_out_of_limits")),
+                       "the refusal flag")
     later = _diag_of(diags, "dep-s", min_time=refused.time + 0.2)
     assert later.mode == "hold"
     np.testing.assert_allclose(later.q_d, target, atol=1e-12)  # the refused setpoint was not applied
@@ -254,11 +255,12 @@ def test_streamed_reference_followed_and_out_of_limit_refused(stack, session):
     outside = goal.copy()
     outside[2] = limits.position_lower[2] - 0.2
     session.put(keys.trajectory, encode(TrajectoryRequest("move", target=outside.tolist())))
-    wait_for(lambda: diags.last(lambda d: "trajectory_refused" in d.flags), "the refused move")
+    wait_for(lambda: diags.last(lambda d: flags_raised(settled, d).get("trajectory_refused")), "the refused move")
     broken = scenario_deployment("dep-broken", "paper-1")
     broken = DeploymentMsg(broken.id, broken.assembly, {**broken.settings, "rate_hz": -5.0}, broken.plant, 0.0)
     session.put(keys.deployment, encode(broken))
-    rejected = wait_for(lambda: diags.last(lambda d: "deployment_rejected" in d.flags), "the rejected deployment")
+    rejected = wait_for(lambda: diags.last(lambda d: flags_raised(settled, d).get("deployment_rejected")),
+                        "the rejected deployment")
     still = _diag_of(diags, "dep-s", "hold", min_time=rejected.time + 0.2)
     assert still.cycles > rejected.cycles and still.deployment_id == "dep-s"
     np.testing.assert_allclose(still.q_d, goal, atol=1e-12)

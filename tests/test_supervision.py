@@ -23,7 +23,7 @@ from services.config_api.auth import auth_headers
 from shared.cycle import ControlCycle, prepare
 from shared.deployment import build_deployment, deployment_spec
 from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand
+from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, flags_raised
 from shared.motion import scenario_trajectories
 from shared.trajectory import rest_configuration
 from stacks import ROOT, PrivateBus, free_port
@@ -96,15 +96,16 @@ def test_each_killed_service_is_restarted_and_the_cell_goes_on(tmp_path, monkeyp
             assert httpx.get(f"{api}/deployments").json() == history
 
             # plant: restarted (its seq from 1 again); the controller's watchdog fires, it re-syncs
-            mark, killed_at = len(lines), time.perf_counter()
+            mark, killed_at, at_kill = len(lines), time.perf_counter(), diags.last()
             kill(up, "services.plant_sim")
             wait_for(lambda: said(lines, "plant is ready again", mark), "plant restarted")
             new_plant = lambda: [(t, s) for t, s in states.timed() if t > killed_at and s.seq <= 5]  # noqa: E731
             restarted_at = wait_for(new_plant, "the new plant's first states")[0][0]
             wait_for(lambda: states.last(lambda s: s.status == "ok" and s.seq > 200), "the new plant running")
-            after_kill = [d for t, d in diags.timed() if t > killed_at]
-            assert any(d.mode == "fault" for d in after_kill) and said(lines, "no valid state for 500 ms", mark)
-            # recovered (its log: a diagnostics sample, which reports the flag once, may be dropped under load)
+            # the watchdog fired and the plant's states recovered (the counts: a sample may be dropped under load)
+            recovered = wait_for(lambda: diags.last(lambda d: flags_raised(at_kill, d).get("state_recovered")),
+                                 "the recovery counted")
+            assert flags_raised(at_kill, recovered).get("state_timeout") and said(lines, "no valid state for 500 ms", mark)
             assert said(lines, "the plant is back: holding its position", mark)
             answered = [c.seq for t, c in commands.timed() if t >= restarted_at and c.deployment_id == active]
             assert answered and answered[0] <= 5  # the commands answer the new plant's states

@@ -74,7 +74,7 @@ def _diagnostics(deployment_id: str, q: list, q_d: list, psd=None) -> Diagnostic
     return Diagnostics(time=1.0, deployment_id=deployment_id, mode="trajectory", kappa_c=40.0, kappa_eff=42.0,
                        rho_norm=0.25, psd_max=psd, error_norm=0.1, loop_us_p50=80.0, loop_us_p99=150.0,
                        missed_deadlines=1, cycles=500, dropped={"late": 2, "dof": 1}, flags=["rate_limited"],
-                       dof=len(q), q=q, q_d=q_d, rate_limited=7)
+                       dof=len(q), q=q, q_d=q_d, rate_limited=7, flag_counts={"rate_limited": 7})
 
 
 def test_payloads_follow_the_deployment_and_match_the_urdf_kinematics():
@@ -107,6 +107,7 @@ def test_payloads_follow_the_deployment_and_match_the_urdf_kinematics():
     assert (d["psd_band_min"], d["psd_band_max"]) == (psd_noise_level(s.sigma_u_min, s.rate_hz),
                                                       psd_noise_level(s.sigma_u_max, s.rate_hz))
     assert d["one_plus_rho_norm"] == 1.25 and d["dropped_total"] == 3 and d["rate_limited"] == 7
+    assert d["flags"] == ["rate_limited"] and d["flag_counts"] == {"rate_limited": 7}
     assert d["psd_band_min"] < d["psd_band_max"]
     before = json.loads(view.diagnostics(_diagnostics("d0", [], []), 10.3)[0].data)
     assert before["joint_error"] == [] and before["psd_band_min"] is None

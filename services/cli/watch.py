@@ -38,13 +38,15 @@ def topology_line(api: str) -> str:
 def table(msg: Diagnostics, key: str, received: int, topology: str = "") -> str:
     psd = "-" if msg.psd_max is None else f"{msg.psd_max:.4g}"
     dropped = ", ".join(f"{k} {v}" for k, v in msg.dropped.items()) or "none"
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(msg.flag_counts.items())) or "none"
     lines = [f"{key}   ({received} messages)",
              f"deployment {msg.deployment_id or '-'}   mode {msg.mode}   t {msg.time:.3f} s   dof {msg.dof}",
              f"error norm {msg.error_norm:.3e} rad   kappa_C {msg.kappa_c:.4g}   kappa_eff {msg.kappa_eff:.4g}   "
              f"||rho|| {msg.rho_norm:.4g}   max PSD {psd}",
              f"loop p50 {msg.loop_us_p50:.0f} us   p99 {msg.loop_us_p99:.0f} us   missed {msg.missed_deadlines} "
              f"of {msg.cycles} cycles   rate-limited {msg.rate_limited}   dropped {dropped}",
-             f"flags {', '.join(msg.flags) or 'none'}", *([topology] if topology else []), "",
+             f"flags {', '.join(msg.flags) or 'none'}   raised since start {counts}",
+             *([topology] if topology else []), "",
              f"{'joint':>5} {'q rad':>10} {'q_d rad':>10} {'error':>10}"]
     lines += [f"{i + 1:>5} {q:>10.4f} {qd:>10.4f} {qd - q:>10.2e}" for i, (q, qd) in enumerate(zip(msg.q, msg.q_d))]
     return "\n".join(lines)

@@ -25,7 +25,7 @@ from shared.errors import InputError
 from shared.feasibility import MAX_JOINTS, hold_check
 from shared.library import LIBRARIES_ROOT, with_uncertainty
 from shared.library_loader import load_library
-from shared.messages import DeploymentMsg, Diagnostics, TrajectoryRequest
+from shared.messages import DeploymentMsg, Diagnostics, TrajectoryRequest, flags_raised
 from shared.model import RobotModel
 from shared.motion import move_to, named_trajectory, scenario_trajectories
 from shared.trajectory import rest_configuration
@@ -100,6 +100,7 @@ class Deployer:
         self._state_lock = threading.Lock()  # the two below, shared with the Zenoh thread
         self._pending: Built | None = None
         self._active: Built | None = None
+        self._diagnostics: Diagnostics | None = None  # the latest sample (its flag counts: what was raised since)
         self._named = scenario_trajectories()  # the named trajectories the controller knows
         link.on_diagnostics = self.diagnostics_arrived
         self._restore()
@@ -186,16 +187,15 @@ class Deployer:
     def diagnostics_arrived(self, msg: Diagnostics) -> None:
         """On a Zenoh thread: the controller runs the pending deployment -> it is the active one;
         it flags a refused deployment -> the pending one failed (only one is pending at a time)."""
-        pending = self._pending
-        if pending is None:
-            return
         with self._state_lock:
-            if self._pending is not pending:
+            before, self._diagnostics = self._diagnostics, msg
+            pending = self._pending
+            if pending is None:
                 return
             if msg.deployment_id == pending.row.id and self.store.activate(pending.row.id):
                 self._active = Built(self.store.deployment(pending.row.id), pending.model)
                 self._pending = None
-            elif "deployment_rejected" in msg.flags:
+            elif flags_raised(before, msg).get("deployment_rejected"):
                 self.store.mark_failed(pending.row.id, "the controller refused it (see its log)")
                 self._pending = None
                 if self._active is not None:  # late joiners get the one that runs
