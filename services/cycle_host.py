@@ -46,7 +46,7 @@ def log(message: str) -> None:
 
 
 class Plant(Protocol):
-    """A co-located plant's deployment input (services.adapters.base.PlantAdapter)."""
+    """A co-located plant's deployment input (services.plant_adapter.PlantAdapter)."""
 
     def prepare(self, spec: DeploymentSpec): ...  # off the loop; InputError: this robot cannot run it
 

@@ -1,7 +1,7 @@
 """The plant's side of the bus contract as pure per-cycle logic (docs/plant-contract.md): the
 command gate with its watchdogs (counted in published states, or on a wall clock passed in) and safe
 state, and the final torque guard (limits and rate). No I/O and no clock of its own: used by every
-plant through services.adapters.base (MuJoCo, ROS 2, Franka) and, for the guard, by the controller.
+plant through services.plant_adapter (MuJoCo, ROS 2, Franka) and, for the guard, by the controller.
 
 The torque-rate limit is the modules' own ``limits.torque_rate`` times the control period; a joint
 whose module gives none (inf) is unlimited in rate and only the torque limit applies. There is no

@@ -8,7 +8,7 @@ import pytest
 
 from bench.loop import TARGETS, run
 from services.cycle_host import CONTROLLER_STAGES
-from services.adapters.base import PLANT_STAGES
+from services.plant_adapter import PLANT_STAGES
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-"""The plant contract's command side (shared/safety.py, services/adapters/base.py,
+"""The plant contract's command side (shared/safety.py, services/plant_adapter.py,
 docs/plant-contract.md): the torque guard, command validity (seq echo, deployment id, joint
 count), the watchdogs (per published state, on a wall clock) and the safe state, restarts, and the
 safe state's hold torque against MuJoCo's gravity. tests/test_plant_contract.py runs the bus side
@@ -13,7 +13,7 @@ import pytest
 
 from dataclasses import replace
 
-from services.adapters.base import Accepted, plant_deployment
+from services.plant_adapter import Accepted, plant_deployment
 from shared.safety import DEFAULT_WATCHDOG_PERIODS, HOLD_DAMPING_FRACTION, CommandGate, PlantDeployment, guard_torque
 from shared.assembly import load_assembly
 from shared.control import ControlSettings

@@ -1,3 +1,3 @@
-"""The plants on the bus (docs/plant-contract.md): ``base`` holds the part every plant shares (the
-MuJoCo simulator of services.plant_sim too), ``ros2`` and ``franka`` put real robots behind their own
-interfaces on it."""
+"""The real robots on the bus (docs/plant-contract.md): ``ros2`` and ``franka`` put them behind their own
+interfaces on the plant base every plant shares, services/plant_adapter.py (the MuJoCo simulator,
+services.plant_sim, too), publishing their chain with services/topology_publisher.py."""

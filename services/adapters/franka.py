@@ -33,13 +33,12 @@ import pylibfranka
 
 from services.bus import end_process, service_main, stop_on_signals
 from services.cycle_host import CycleHost
+from services.plant_adapter import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
+from services.topology_publisher import TopologyPublisher
 from shared.deployment import DeploymentSpec
 from shared.assembly import load_assembly
 from shared.errors import InputError
 from shared.topology import chain_of
-
-from .base import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
-from .topology import TopologyPublisher
 
 CONTROLS = ("co-located", "networked")  # where the controller runs: here (default), or its own service
 FRANKA_DOF = 7

@@ -7,7 +7,7 @@ assembly's joint order, and turns each valid TorqueCommand into a ``std_msgs/msg
 for a JointGroupEffortController (default ``/effort_controller/commands``) in that controller's joint
 order. CDR is read and written by the ``rosbags`` typestore (ROS 2 Humble message definitions).
 
-The robot's chain (its topology, services/adapters/topology.py) is configured, not discovered:
+The robot's chain (its topology, services/topology_publisher.py) is configured, not discovered:
 ``--library NAME --modules ID,ID,...`` is published at start (ros2_control reports joints, not modules).
 
     python -m services.adapters.ros2 --robot NAME --joints a,b,c [--command-joints c,a,b] ...
@@ -26,11 +26,10 @@ import zenoh
 from rosbags.typesys import Stores, get_typestore
 
 from services.bus import end_process, service_main, stop_on_signals
+from services.plant_adapter import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
+from services.topology_publisher import TopologyPublisher
 from shared.deployment import DeploymentSpec
 from shared.errors import InputError
-
-from .base import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
-from .topology import TopologyPublisher
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 JOINT_STATE = "sensor_msgs/msg/JointState"

@@ -1,6 +1,6 @@
 """The simulated robot on the bus: a MuJoCo plant (``shared.plant.Plant``) as a plant adapter.
 
-It runs on ``services.adapters.base.PlantAdapter``, the base of every plant (ROS 2 and Franka too):
+It runs on ``services.plant_adapter.PlantAdapter``, the base of every plant (ROS 2 and Franka too):
 the command gate (checks, refusals counted by reason and logged every DROP_LOG_S), the torque guard
 (torque limits and the modules' own ``limits.torque_rate`` times the period; no rate limit where a
 module gives none), the watchdogs and the safe state, the deployment echo and the resume are the
@@ -20,7 +20,7 @@ In the safe state (states: "safe_stop", deployment id "") the plant advances at 
 under the gate's hold torque g0(q) - D qd (D = 0.5 tau_max / qd_max; D dt / M_ii < 0.5 for the
 shipped robots at 1 kHz: a stable brake) until a fresh deployment or a ResumeRequest.
 
-The chain the plant runs is its topology (services/adapters/topology.py), published with the first
+The chain the plant runs is its topology (services/topology_publisher.py), published with the first
 state of every robot whose modules differ; ``mrrctl plant reconfigure`` swaps it live (reconfigure.py).
 
 ``--control co-located``: the controller runs in this process (services.cycle_host.CycleHost,
@@ -38,10 +38,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from services.adapters.base import Accepted, PlantAdapter
-from services.adapters.topology import TopologyPublisher
 from services.bus import end_process, stop_on_signals
 from services.cycle_host import CycleHost
+from services.plant_adapter import Accepted, PlantAdapter
+from services.topology_publisher import TopologyPublisher
 from services.plant_sim.reconfigure import Reconfigurer
 from services.runtime import tune_for_latency
 from shared.assembly import load_assembly

@@ -1,5 +1,5 @@
-"""The plant side of the bus contract (docs/plant-contract.md), shared by every plant: the MuJoCo
-simulator (services.plant_sim), ROS 2 (ros2.py) and Franka (franka.py).
+"""The plant side of the bus contract (docs/plant-contract.md), shared service infrastructure of every
+plant: the MuJoCo simulator (services.plant_sim) and the robot adapters, ROS 2 and Franka (services.adapters).
 
 ``CommandGate`` (shared.safety) is the per-cycle state of a plant's command input, without I/O: which
 commands are valid (seq echo, deployment id, joint count), the command watchdogs and the safe state,
