@@ -97,7 +97,7 @@ class Deployer:
     def __init__(self, store: Store, link: BusLink, max_joints: int = MAX_JOINTS):
         self.store, self.link, self.max_joints = store, link, max_joints
         self._lock = asyncio.Lock()  # one deployment request at a time
-        self._state_lock = threading.Lock()  # the two below, shared with the Zenoh thread
+        self._state_lock = threading.Lock()  # the three below, shared with the Zenoh thread
         self._pending: Built | None = None
         self._active: Built | None = None
         self._diagnostics: Diagnostics | None = None  # the latest sample (its flag counts: what was raised since)
@@ -186,7 +186,8 @@ class Deployer:
 
     def diagnostics_arrived(self, msg: Diagnostics) -> None:
         """On a Zenoh thread: the controller runs the pending deployment -> it is the active one;
-        it flags a refused deployment -> the pending one failed (only one is pending at a time)."""
+        it counts a refused deployment since the previous sample -> the pending one failed (only one is
+        pending at a time)."""
         with self._state_lock:
             before, self._diagnostics = self._diagnostics, msg
             pending = self._pending
