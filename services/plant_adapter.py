@@ -28,7 +28,7 @@ import zenoh
 
 from services import stages
 from services.bus import Mailbox, close_session, follow_deployments, on_network_thread, open_session
-from services.runtime import LimitedLog
+from services.runtime import LimitedLog, leave_realtime
 from shared.deployment import DeploymentSpec, deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
@@ -316,6 +316,7 @@ class PlantAdapter:
 
     def _build_deployments(self) -> None:
         """Worker: the deployments published (and the current one, from config_api); the latest wins."""
+        leave_realtime()
         while not self._closed.is_set():
             data = self._deployments.take(timeout=DEPLOYMENT_POLL_S)
             if data is None:

@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from services.bus import Mailbox
-from services.runtime import LimitedLog
+from services.runtime import LimitedLog, leave_realtime
 from shared.deployment import DeploymentSpec, deployment_spec
 from shared.errors import InputError
 from shared.messages import DeploymentMsg, ReconfigureRequest, decode
@@ -45,6 +45,7 @@ class Reconfigurer:
         return (self._sub,)
 
     def _work(self) -> None:
+        leave_realtime()  # a rebuild must not hold the plant's CPU from its loop
         while not self.sim.stop.is_set():
             data = self._requests.take(timeout=POLL_S)
             if data is not None:
