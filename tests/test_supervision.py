@@ -96,7 +96,7 @@ def test_each_killed_service_is_restarted_and_the_cell_goes_on(tmp_path, monkeyp
             assert httpx.get(f"{api}/deployments").json() == history
 
             # plant: restarted (its seq from 1 again); the controller's watchdog fires, it re-syncs
-            mark, killed_at, at_kill = len(lines), time.perf_counter(), diags.last()
+            mark, killed_at, at_kill, old_seq = len(lines), time.perf_counter(), diags.last(), states.last().seq
             kill(up, "services.plant_sim")
             wait_for(lambda: said(lines, "plant is ready again", mark), "plant restarted")
             new_plant = lambda: [(t, s) for t, s in states.timed() if t > killed_at and s.seq <= 5]  # noqa: E731
@@ -107,8 +107,10 @@ def test_each_killed_service_is_restarted_and_the_cell_goes_on(tmp_path, monkeyp
                                  "the recovery counted")
             assert flags_raised(at_kill, recovered).get("state_timeout") and said(lines, "no valid state for 500 ms", mark)
             assert said(lines, "the plant is back: holding its position", mark)
+            # the commands answer the new plant's states (its first ones may carry no deployment yet: not served)
             answered = [c.seq for t, c in commands.timed() if t >= restarted_at and c.deployment_id == active]
-            assert answered and answered[0] <= 5  # the commands answer the new plant's states
+            new_seqs = {s.seq for t, s in states.timed() if t >= restarted_at}
+            assert answered and answered[0] in new_seqs and answered[0] < old_seq, (answered[:3], old_seq)
 
             # controller: restarted; the plant is in its safe stop until `mrrctl resume`, then tracks
             mark, killed_at = len(lines), time.perf_counter()
