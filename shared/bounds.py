@@ -196,27 +196,33 @@ class ExactHull(_Bound):
         zero = np.zeros(k)
         self._combine = np.asfortranarray(np.column_stack([  # (column-major: OpenBLAS's faster layout here)
             np.concatenate([-offset, v]), np.concatenate([offset, v]), np.concatenate([nominal, zero])]))
-        self._WW = np.zeros((n, 2 * k))  # [W, |W|]
-        self._W, self._absW = self._WW[:, :k], self._WW[:, k:]
-        self._abs = np.empty((n, k))  # |W| goes through this: numpy copies an output interleaved with its input
-        self._Y = self._WW[:, :10 * n]  # Pinocchio's regressor of the standard inertial parameters
+        # [W, |W|] stored transposed, (2K, n) row-major: W^T and |W|^T are contiguous blocks, so |W| is one
+        # ufunc call without a copy (an output interleaved with its input would be copied first)
+        self._WWt = np.zeros((2 * k, n))
+        self._Wt, self._absWt = self._WWt[:k], self._WWt[k:]
+        self._Yt = self._WWt[:10 * n]  # Pinocchio's regressor of the standard inertial parameters, transposed
+        self._WW = self._WWt.T  # [W, |W|] (n, 2K), a view
+        # Pinocchio's own regressor matrix (column-major (n, 10n), seen transposed): a view that every
+        # computeJointTorqueRegressor call on this data refills in place (Data's members keep their size)
+        self._regressor_view = self._data.jointTorqueRegressor.T
         self._out = np.empty((n, 3))  # (-lower, upper, W p_0) per joint
         self._neg_lower, self._upper, self._tau0 = self._out[:, 0], self._out[:, 1], self._out[:, 2]
+        self._rho = np.empty(n)
         self._scratch = np.empty(n)
-        flat, stride = self._WW.reshape(-1), 2 * k + 1  # W[i, c + i] = flat[c + i * stride]
-        diagonal = lambda c: flat[c::stride][:n]  # noqa: E731 (a view: the entries of column c + i, row i)
+        flat = self._WWt.reshape(-1)  # W[i, c] = flat[c * n + i]
+        self._flat = flat
+        diagonal = lambda c: flat[c * n::n + 1][:n]  # noqa: E731 (a view: the entries of column c + i, row i)
         diagonal(const_col)[:] = 1.0
-        cols = 2 * k  # flat indices into _WW
         nv = self._viscous.size
         self._armature = diagonal(10 * n)
-        self._viscous_cols = self._viscous * cols + 11 * n + np.arange(nv)
-        self._coulomb_cols = self._viscous_cols + nv
+        self._viscous_cols = (11 * n + np.arange(nv)) * n + self._viscous
+        self._coulomb_cols = self._viscous_cols + nv * n
         col = const_col + n
         if sigmoid is not None:
             self._sigmoid_qd, self._sigmoid_s0 = diagonal(col), diagonal(col + n)
             col += 2 * n
         self._reversing = np.flatnonzero(reversal > 0)  # index into the viscous-Coulomb joints
-        self._reversal_cols = self._viscous[self._reversing] * cols + col + np.arange(self._reversing.size)
+        self._reversal_cols = (col + np.arange(self._reversing.size)) * n + self._viscous[self._reversing]
         self._reversal_delta = noise.delta[self._viscous[self._reversing]]
         col += self._reversing.size
         self._regressor = diagonal(col)
@@ -257,21 +263,22 @@ class ExactHull(_Bound):
 
     def _fill(self, q, qd, y) -> np.ndarray:
         """[W, |W|] at the state, and its product (-lower, upper, tau_0) per joint."""
-        WW = self._WW
-        self._Y[...] = pin.computeJointTorqueRegressor(self._pm, self._data, q, qd, y)
+        # eq. 12: W (Pinocchio's regressor and the friction and rounding columns) at (q, qd, y)
+        pin.computeJointTorqueRegressor(self._pm, self._data, q, qd, y)
+        self._Yt[...] = self._regressor_view  # (both row-major (10n, n): a plain copy)
         self._armature[:] = y
         if self._viscous.size:
-            v = qd[self._viscous]
-            WW.flat[self._viscous_cols] = v
-            WW.flat[self._coulomb_cols] = np.sign(v)
+            flat, v = self._flat, qd[self._viscous]
+            flat[self._viscous_cols] = v
+            flat[self._coulomb_cols] = np.sign(v)
             if self._reversing.size:
-                WW.flat[self._reversal_cols] = np.abs(v[self._reversing]) <= self._reversal_delta
+                flat[self._reversal_cols] = np.abs(v[self._reversing]) <= self._reversal_delta
         if self._sigmoid is not None:
             self._sigmoid_qd[:] = qd
             self._sigmoid.nominal(qd, self._sigmoid_s0, self._scratch)
         self._regressor[:] = self.regressor_scale(qd, y)
-        self._absW[...] = np.abs(self._W, out=self._abs)
-        return np.dot(WW, self._combine, out=self._out)
+        np.abs(self._Wt, out=self._absWt)
+        return np.dot(self._WW, self._combine, out=self._out)
 
     def phi(self, q, qd, y) -> tuple[np.ndarray, np.ndarray]:
         """eq. 12 as an exact hull: W·(p_mid - p_0) ± |W|·p_rad over the linear parameters p
@@ -285,10 +292,10 @@ class ExactHull(_Bound):
         non-finite state gives a non-finite result, which its caller checks): tau_0 = M0(q) y + c0 +
         g0 + f(qd; p_0), the model's own friction (Coulomb's sign(qd) included; the controller adds its
         smoothing correction), and rho of eq. 11 relative to the computed tau_0. tau_0 is a view that
-        the next call overwrites."""
+        the next call overwrites, and so is rho."""
         self._fill(q, qd, y)
         # eq. 11: max(|lower|, |upper|) = max(-lower, upper), as lower <= w <= upper for every w
-        return self._tau0, np.maximum(self._neg_lower, self._upper)
+        return self._tau0, np.maximum(self._neg_lower, self._upper, out=self._rho)
 
 
 class IANEA(_Bound):

@@ -40,6 +40,7 @@ CONTROLLERS = ("robust", "id_pid", "classical")
 CLASSICAL_CONFIGURATIONS = 200
 CLASSICAL_PARAMETER_DRAWS = 8
 FLOOR_STATES = 200  # Monte Carlo states of the kappa-floor check (deployment time only)
+_new = tuple.__new__  # a NamedTuple from a tuple of all its fields (what its generated __new__ calls)
 
 
 class Reference(NamedTuple):
@@ -443,7 +444,9 @@ class Controller:
         self._yz = np.empty((2, n))
         self._y, self._z_unit = self._yz
         self._keep = np.empty(n, dtype=bool)
-        self._last_q, self._has_last_q = np.zeros(n), False
+        self._wanted, self._held = np.empty(n), np.empty(n)
+        self._valid = None  # the last valid inputs as one list (qdd_d, q, qd, q_d, qd_d), None before any
+        self._q_at, self._qd_d_at = slice(n, 2 * n), slice(4 * n, 5 * n)  # where q and qd_d are in it
         self.reset()
 
     def reset(self) -> None:
@@ -461,13 +464,14 @@ class Controller:
         within the torque limits."""
         np.clip(tau, self._tau_min, self._tau_max, out=self._applied)
 
-    def _command(self, wanted: np.ndarray, flags: list) -> tuple[np.ndarray | None, bool]:
-        """(command, whether it differs from ``wanted``): ``wanted`` within the torque limits, then
-        within max_step of the last command (which is within the limits: so is every point between
-        them); (None, True) if ``wanted`` is not finite."""
+    def _command(self, wanted: np.ndarray, flags: tuple) -> tuple[np.ndarray | None, bool, tuple]:
+        """(command, whether it differs from ``wanted``, ``flags`` and what was cut): ``wanted`` within
+        the torque limits, then within max_step of the last command (which is within the limits: so is
+        every point between them); (None, True, flags) if ``wanted`` is not finite. The command is a
+        new array."""
         # eq. 4: the input u a plant really applies, bounded in value and in rate
         np.add(self._reach, self._applied, out=self._window)  # (lower, upper)
-        held = np.minimum(wanted, self._tau_max)  # what saturation alone would command
+        held = np.minimum(wanted, self._tau_max, out=self._held)  # what saturation alone would command
         np.maximum(held, self._tau_min, out=held)
         tau = np.maximum(held, self._lower)
         np.minimum(tau, self._upper, out=tau)
@@ -475,14 +479,14 @@ class Controller:
         cut = commanded != asked  # (NaN differs from itself)
         if cut:
             if not math.isfinite(sum(asked)):
-                return None, True
+                return None, True, flags
             held = held.tolist()
             if held != asked:
-                flags.append("saturated")
+                flags += ("saturated",)
             if commanded != held:
-                flags.append("rate_limited")
+                flags += ("rate_limited",)
         self._applied[:] = tau
-        return tau, cut
+        return tau, cut, flags
 
     @property
     def integral(self) -> np.ndarray:
@@ -504,10 +508,10 @@ class Controller:
         except (ValueError, TypeError):
             raise InputError("controller.step", f"q, qd and the reference q, qd, qdd must be {n} numbers "
                                                 "each") from None
-        if not math.isfinite(sum(self._inputs.tolist())):  # non-finite input (or so large that the sum overflows)
+        values = self._inputs.tolist()
+        if not math.isfinite(sum(values)):  # non-finite input (or so large that the sum overflows)
             return self._safe()
-        flags = []
-        q, qd, xi, y, ie = self._q, self._qd, self._xi, self._y, self._ie
+        q, xi, ie = self._q, self._xi, self._ie
         # eq. 15: xi = (int e, e, de), e = q_d - q; int e by the rectangle rule, clamped (anti-windup)
         np.dot(self._affine, self._measured, out=xi)
         if self._integral_on:
@@ -517,12 +521,12 @@ class Controller:
         np.dot(self._linear, self._terms, out=self._yz)
         try:
             # eq. 6: M0(q) y + c0 + g0 (armature included) + f0(qd), and the robust term
-            tau0, rho = self._nominal(q, qd, y)
-            u_r, kappa_c, kappa_eff, rho_norm, xi_bound = self._robust(q, xi, rho, flags)
+            tau0, rho = self._nominal(q, self._qd, self._y)
+            u_r, kappa_c, kappa_eff, rho_norm, xi_bound, flags = self._robust(q, xi, rho)
         except InputError:  # the bound refuses a non-finite y (finite but absurdly large input)
             return self._safe()
-        wanted = np.add(tau0, u_r)
-        tau, cut = self._command(wanted, flags)
+        wanted = np.add(tau0, u_r, out=self._wanted)
+        tau, cut, flags = self._command(wanted, flags)
         if tau is None:  # not finite
             return self._safe()
         if not cut:
@@ -531,31 +535,37 @@ class Controller:
             if self.robust_term:  # what saturation and the rate limit cut is not applied
                 u_r = np.subtract(tau, tau0)
             np.copyto(self._integral, ie, where=np.equal(tau, wanted, out=self._keep))
-        self._last_q[:] = q
-        self._has_last_q = True
-        psd = self._after(u_r, rho_norm, self._qd_d, flags)
-        return StepResult(tau, u_r, Diagnostics(kappa_c, kappa_eff, rho_norm, psd, math.hypot(*self._e.tolist()),
-                                                self._bound_method, tuple(flags), xi_bound))
+        self._valid = values
+        psd, flags = self._after(u_r, rho_norm, values, flags)
+        # tau and u_r are new arrays every cycle (a caller may keep them); the NamedTuples are built
+        # without their Python-level __new__ (the same tuples)
+        return _new(StepResult, (tau, u_r, _new(Diagnostics, (
+            kappa_c, kappa_eff, rho_norm, psd, math.hypot(*self._e.tolist()), self._bound_method, flags, xi_bound))))
 
     def _nominal(self, q, qd, y):
         """(M0(q) y + c0 + g0 + f0(qd), rho or None): Pinocchio's RNEA and the smoothed friction."""
         tau = pin.rnea(self._pm, self._data, q, qd, y) + self._friction(qd)[0]
         return tau, None
 
-    def _robust(self, q, xi, rho, flags):
-        """(u_r, kappa_C, kappa_eff, rho-norm, xi bound) of the robust term: none for the plain ID-PID."""
-        return np.zeros(self.n), 0.0, 0.0, 0.0, 0.0
+    def _robust(self, q, xi, rho):
+        """(u_r, kappa_C, kappa_eff, rho-norm, xi bound, flags) of the robust term, u_r a new array:
+        none for the plain ID-PID."""
+        return np.zeros(self.n), 0.0, 0.0, 0.0, 0.0, ()
 
-    def _after(self, u_r, rho_norm, reference_qd, flags) -> float | None:
-        """End-of-cycle bookkeeping (the tuner); returns the last PSD value."""
-        return None
+    def _after(self, u_r, rho_norm, values: list, flags: tuple) -> tuple[float | None, tuple]:
+        """End-of-cycle bookkeeping (the tuner) with the cycle's inputs ``values`` (qdd_d, q, qd, q_d,
+        qd_d as one list); returns the last PSD value and ``flags`` with what it adds."""
+        return None, flags
 
     def _safe(self) -> StepResult:
         """Finite in-limit command for non-finite input: nominal gravity at the current q if it is
         finite (else the last valid q; zero torque before any), damped by K_D M0_ii qd if qd is
         finite. No state is updated."""
         q, qd = self._q, self._qd
-        q_safe = q.copy() if np.isfinite(q).all() else self._last_q if self._has_last_q else None
+        if np.isfinite(q).all():
+            q_safe = q.copy()
+        else:
+            q_safe = None if self._valid is None else np.array(self._valid[self._q_at])
         if q_safe is None:
             tau = np.zeros(self.n)
         else:
@@ -564,11 +574,10 @@ class Controller:
                 tau -= self._kd * np.diag(pin.crba(self._pm, self._data, q_safe)) * qd
             np.clip(tau, -self._tau_max, self._tau_max, out=tau)
             tau[~np.isfinite(tau)] = 0.0
-        flags = ["nonfinite_input"]
-        tau, _ = self._command(tau, flags)
+        tau, _, flags = self._command(tau, ("nonfinite_input",))
         kappa = self._kappa_c()
         return StepResult(tau, np.zeros(self.n), Diagnostics(kappa, kappa, 0.0, self._last_psd(), 0.0,
-                                                             self._bound_method, tuple(flags), 0.0))
+                                                             self._bound_method, flags, 0.0))
 
     def _kappa_c(self) -> float:
         return 0.0
@@ -616,15 +625,15 @@ class RobustController(Controller):
         rho += residual
         return tau0 + corr, rho
 
-    def _robust(self, q, xi, rho, flags):
+    def _robust(self, q, xi, rho):
         rho_norm = math.hypot(*rho.tolist())
         kappa_c = self.tuner.kappa
         # eq. 27: kappa_eff = max(kappa_C, 1 + ||rho||)
         kappa_eff = (1.0 + rho_norm) * self._floor_scale
         if kappa_c >= kappa_eff:
-            kappa_eff = kappa_c
+            kappa_eff, flags = kappa_c, ()
         else:
-            flags.append("kappa_floor")
+            flags = ("kappa_floor",)
         # eqs. 15-16: z = B^T P xi with the constant P = blockdiag(m_i P_unit) (Q_i = m_i Q_unit), P_unit[-1] . xi
         # from step's product
         u_r = np.multiply(self._z_unit, self._q_diag)
@@ -632,13 +641,14 @@ class RobustController(Controller):
         # eq. 22 at this cycle: C / kappa_P with kappa_eff = kappa_P ||rho|| + phi_P, phi_P = 1 (eq. 19)
         xi_bound = self._xi_factor * rho_norm / (kappa_eff - 1.0) if rho_norm > 0.0 else 0.0
         u_r *= kappa_eff
-        return u_r, kappa_c, kappa_eff, rho_norm, xi_bound
+        return u_r, kappa_c, kappa_eff, rho_norm, xi_bound, flags
 
-    def _after(self, u_r, rho_norm, reference_qd, flags):
-        self.tuner.push(u_r, rho_norm, math.hypot(*reference_qd.tolist()))
-        if self.tuner.paused:
-            flags.append("tuner_paused")
-        return self.tuner.last_psd
+    def _after(self, u_r, rho_norm, values, flags):
+        tuner = self.tuner
+        tuner.push(u_r, rho_norm, math.hypot(*values[self._qd_d_at]))
+        if tuner.paused:
+            flags += ("tuner_paused",)
+        return tuner.last_psd, flags
 
     def _kappa_c(self) -> float:
         return self.tuner.kappa
@@ -653,7 +663,7 @@ class ClassicalController(Controller):
 
     robust_term = True
 
-    def _robust(self, q, xi, rho, flags):
+    def _robust(self, q, xi, rho):
         # Siciliano et al. 2010 eq. 8.5.3 (Bascetta & Rocco 2010): w = rho_c z / ||z|| (z / epsilon inside)
         c = self.deployment.classical
         flat = xi.reshape(-1)
@@ -661,7 +671,7 @@ class ClassicalController(Controller):
                  + c.inverse_inertia_max * c.perturbation_max) / (1.0 - c.alpha)
         z = self._p3 @ xi
         w = z * (rho_c / max(math.sqrt(z @ z), c.boundary_layer))
-        return mass_matrix(self._pm, self._data, q) @ w, 0.0, 0.0, rho_c, 0.0
+        return mass_matrix(self._pm, self._data, q) @ w, 0.0, 0.0, rho_c, 0.0, ()
 
 
 _CLASSES = {"robust": RobustController, "id_pid": IdPidController, "classical": ClassicalController}
