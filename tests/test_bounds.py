@@ -197,6 +197,23 @@ def test_drawn_models_contained_and_linear_path_equals_rnea(case):
         assert_contained(case, (q, qd, y), w, tau0, "drawn rnea models", ("exact",))
 
 
+def test_hot_path_equals_the_checked_path_over_successive_states(case):
+    """``nominal_and_rho`` (the controller's path: work buffers and Pinocchio's regressor reused every
+    call) gives, state after state, tau_0 = rnea + the model's friction and the same rho as ``rho``
+    and as a bound of its own made for that state alone."""
+    bound, data = case.bounds["exact"], case.pm.createData()
+    kept = []
+    for q, qd, y in case.states:
+        tau0, rho = (a.copy() for a in bound.nominal_and_rho(q, qd, y))
+        np.testing.assert_allclose(tau0, case.tau(case.pm, data, q, qd, y), rtol=1e-10, atol=1e-10)
+        np.testing.assert_array_equal(rho, bound.rho(q, qd, y))
+        fresh = ExactHull(case.model, case.d_max)
+        np.testing.assert_allclose(rho, fresh.rho(q, qd, y), rtol=1e-13, atol=0)
+        kept.append((tau0, rho))
+    for (q, qd, y), (tau0, rho) in zip(case.states[::-1], kept[::-1]):  # the other order: no state carried
+        np.testing.assert_array_equal(bound.nominal_and_rho(q, qd, y)[1], rho)
+
+
 def _module_draw(library, rng, corner):
     """Every module parameter drawn inside its box (vertices if ``corner``); each inertia tensor is
     scaled as a whole, so every body stays physically consistent."""

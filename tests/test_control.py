@@ -200,6 +200,28 @@ def test_nonfinite_input_gives_a_safe_finite_command(panda, bad, field):
     assert "nonfinite_input" not in r.diagnostics.flags
 
 
+@pytest.mark.parametrize("kind", ["robust", "id_pid"])  # (the classical controller cannot be deployed on the Panda)
+def test_step_results_kept_across_cycles_do_not_change(panda, kind):
+    """A caller may keep a StepResult (the cycle keeps the last one, a TorqueCommand is built from its
+    tau): the controller's later cycles, cut or not, never write into it."""
+    ctl = controller(panda, controller=kind)
+    rng = np.random.default_rng(5)
+    q0 = np.array([0.1, -0.3, 0.2, -1.5, 0.1, 1.2, 0.3])
+    kept = []
+    for k in range(300):
+        noise = 0.5 if k % 3 == 0 else 0.001  # every third cycle a velocity spike: the rate limit cuts
+        q = q0 + rng.normal(0, 0.001, 7)
+        r = ctl.step(q, rng.normal(0, noise, 7), Reference(q0, np.full(7, 0.05), np.zeros(7)))
+        kept.append((r, r.tau.copy(), r.tau_robust.copy(), r.diagnostics))
+    assert any("rate_limited" in r.diagnostics.flags for r, *_ in kept)  # the cut path ran
+    assert any(not r.diagnostics.flags for r, *_ in kept)  # and the uncut one
+    for r, tau, tau_robust, diagnostics in kept:
+        np.testing.assert_array_equal(r.tau, tau)
+        np.testing.assert_array_equal(r.tau_robust, tau_robust)
+        assert r.diagnostics is diagnostics and isinstance(r.diagnostics.flags, tuple)
+    assert len({id(r.tau) for r, *_ in kept} | {id(r.tau_robust) for r, *_ in kept}) == 2 * len(kept)
+
+
 def test_nonfinite_input_before_any_valid_state_gives_zero_torque(paper5):
     ctl = controller(paper5)
     r = ctl.step(np.full(6, np.nan), np.zeros(6), hold(Q_REF))
