@@ -446,7 +446,7 @@ class Controller:
         self._keep = np.empty(n, dtype=bool)
         self._wanted, self._held = np.empty(n), np.empty(n)
         self._valid = None  # the last valid inputs as one list (qdd_d, q, qd, q_d, qd_d), None before any
-        self._q_at, self._qd_d_at = slice(n, 2 * n), slice(4 * n, 5 * n)  # where q and qd_d are in it
+        self._q_at, self._q_d_at, self._qd_d_at = slice(n, 2 * n), slice(3 * n, 4 * n), slice(4 * n, 5 * n)  # in it
         self.reset()
 
     def reset(self) -> None:
@@ -502,9 +502,10 @@ class Controller:
         """One control cycle: torque for the measured (q, qd) and the reference."""
         n = self.n
         try:
-            if len(ref) != 3 or not len(q) == len(qd) == len(ref[0]) == len(ref[1]) == len(ref[2]) == n:
+            q_d, qd_d, qdd_d = ref
+            if not len(q) == len(qd) == len(q_d) == len(qd_d) == len(qdd_d) == n:
                 raise ValueError
-            self._q[:], self._qd[:], self._q_d[:], self._qd_d[:], self._qdd_d[:] = q, qd, ref[0], ref[1], ref[2]
+            self._q[:], self._qd[:], self._q_d[:], self._qd_d[:], self._qdd_d[:] = q, qd, q_d, qd_d, qdd_d
         except (ValueError, TypeError):
             raise InputError("controller.step", f"q, qd and the reference q, qd, qdd must be {n} numbers "
                                                 "each") from None
@@ -534,13 +535,14 @@ class Controller:
         else:  # joints whose command was cut: no integration there (anti-windup)
             if self.robust_term:  # what saturation and the rate limit cut is not applied
                 u_r = np.subtract(tau, tau0)
-            np.copyto(self._integral, ie, where=np.equal(tau, wanted, out=self._keep))
+            np.putmask(self._integral, np.equal(tau, wanted, out=self._keep), ie)
         self._valid = values
         psd, flags = self._after(u_r, rho_norm, values, flags)
         # tau and u_r are new arrays every cycle (a caller may keep them); the NamedTuples are built
         # without their Python-level __new__ (the same tuples)
         return _new(StepResult, (tau, u_r, _new(Diagnostics, (
-            kappa_c, kappa_eff, rho_norm, psd, math.hypot(*self._e.tolist()), self._bound_method, flags, xi_bound))))
+            kappa_c, kappa_eff, rho_norm, psd, math.dist(values[self._q_d_at], values[self._q_at]), self._bound_method,
+            flags, xi_bound))))
 
     def _nominal(self, q, qd, y):
         """(M0(q) y + c0 + g0 + f0(qd), rho or None): Pinocchio's RNEA and the smoothed friction."""
@@ -606,6 +608,7 @@ class RobustController(Controller):
         super().__init__(deployment)
         self._bound = deployment.bound
         self._q_diag = g.q_diag
+        self._gain, self._gain_kappa = np.empty(self.n), math.nan  # kappa_eff m_i, and the kappa_eff it is for
         self._xi_factor = deployment.xi_bound_factor
         # 1 + ||rho|| rounded up: the n-term dot product and the square root (eq. 27 to the last bit)
         self._floor_scale = 1.0 + (self.n + 4) * np.finfo(float).eps
@@ -635,12 +638,15 @@ class RobustController(Controller):
         else:
             flags = ("kappa_floor",)
         # eqs. 15-16: z = B^T P xi with the constant P = blockdiag(m_i P_unit) (Q_i = m_i Q_unit), P_unit[-1] . xi
-        # from step's product
-        u_r = np.multiply(self._z_unit, self._q_diag)
-        # eqs. 19, 26: u = ... - nu_ID with nu_ID = -kappa z, i.e. u_r = +kappa_eff z (makes dV/dt < 0)
+        # from step's product; eqs. 19, 26: u = ... - nu_ID with nu_ID = -kappa z, i.e. u_r = +kappa_eff z
+        # (makes dV/dt < 0), as (P_unit[-1] . xi) (kappa_eff m_i): kappa_eff m changes when kappa_C does (once a
+        # tuner batch) or while the floor binds
+        if kappa_eff != self._gain_kappa:
+            np.multiply(self._q_diag, kappa_eff, out=self._gain)
+            self._gain_kappa = kappa_eff
+        u_r = np.multiply(self._z_unit, self._gain)
         # eq. 22 at this cycle: C / kappa_P with kappa_eff = kappa_P ||rho|| + phi_P, phi_P = 1 (eq. 19)
         xi_bound = self._xi_factor * rho_norm / (kappa_eff - 1.0) if rho_norm > 0.0 else 0.0
-        u_r *= kappa_eff
         return u_r, kappa_c, kappa_eff, rho_norm, xi_bound, flags
 
     def _after(self, u_r, rho_norm, values, flags):
