@@ -2,7 +2,10 @@
 deployment (init) time and the lambda_M Monte Carlo convergence (paper Fig. 3), per assembly.
 
 Every timing has an anchor measured in the same run on the same states: Pinocchio's own rnea +
-computeJointTorqueRegressor + crba (``pinocchio_anchor_us_p50``), and the step's ratio to it.
+computeJointTorqueRegressor + crba (``pinocchio_anchor_us_p50``), and the step's ratio to it
+(``step_over_anchor``). The anchor and the step are timed in alternating blocks of BLOCK calls, so
+that a change of the machine's load during the run reaches both alike (``pinocchio_anchor_halves_us_p50``:
+the anchor over the first and the second half of the run).
 
 States are "realistic random-ish": the paper's eq. 32 reference (sin^2 per joint, the frequencies
 of Sec. V, amplitudes half of what the limits allow) sampled at the control rate, the measured
@@ -32,6 +35,7 @@ PAPER_OMEGA = (0.22, 0.15, 0.18, 0.2, 0.28, 0.32, 0.3)  # rad/s, Sec. V eq. 32
 CURVE_COUNTS = (10, 20, 50, 100, 200, 500, 1000)
 CURVE_SEEDS = (0, 1, 2, 3, 4)
 WARMUP = 200  # untimed first steps
+BLOCK = 50  # calls per block when timings alternate
 INIT_REPEATS = 5
 TRACKING_ERROR = 0.002  # rad
 PARAMETER_DRAWS = 10  # "true" robots per assembly for the containment check
@@ -61,15 +65,20 @@ def _states(model, deployment, count: int, rng: np.random.Generator):
     return q, qd, ref, y
 
 
-def _timed(fn, count: int) -> np.ndarray:
-    """ns per call of fn(k), k < count, the warm-up dropped."""
-    out = np.empty(count, dtype=np.int64)
+def _timed(fn, count: int, *others) -> np.ndarray | list[np.ndarray]:
+    """ns per call of fn(k), k < count, the warm-up dropped; with ``others``, a list of such arrays, one
+    per function, the functions taking turns in blocks of BLOCK calls (each sees k = 0, 1, ... in order)."""
+    fns = (fn, *others)
+    outs = [np.empty(count, dtype=np.int64) for _ in fns]
     clock = time.perf_counter_ns
-    for k in range(count):
-        t0 = clock()
-        fn(k)
-        out[k] = clock() - t0
-    return out[WARMUP:]
+    for start in range(0, count, BLOCK):
+        for f, out in zip(fns, outs):
+            for k in range(start, min(start + BLOCK, count)):
+                t0 = clock()
+                f(k)
+                out[k] = clock() - t0
+    outs = [out[WARMUP:] for out in outs]
+    return outs if others else outs[0]
 
 
 def _true_models(assembly, count: int, seed: int):
@@ -138,13 +147,11 @@ def bench_assembly(name: str, steps: int, states: int, seed: int) -> dict:
 
     gc.disable()
     try:
-        anchor_ns = _timed(anchor, steps + WARMUP)
-        step_ns = _timed(lambda k: ctl.step(q[k], qd[k], Reference(ref.q[k], ref.qd[k], ref.qdd[k])),
-                         steps + WARMUP)
+        anchor_ns, step_ns = _timed(anchor, steps + WARMUP,
+                                    lambda k: ctl.step(q[k], qd[k], Reference(ref.q[k], ref.qd[k], ref.qdd[k])))
         bound_ns = {m: _timed(lambda k, b=b: b.rho(q[k], qd[k], y[k]), steps + WARMUP) for m, b in bounds.items()}
         hot_ns = _timed(lambda k: exact.nominal_and_rho(q[k], qd[k], y[k]), steps + WARMUP)
         regressor_term_ns = _timed(lambda k: exact.regressor_error(qd[k], y[k]), steps + WARMUP)
-        anchor_after_ns = _timed(anchor, steps + WARMUP)
     finally:
         gc.enable()
     pick = rng.choice(steps + WARMUP, size=min(states, steps + WARMUP), replace=False)
@@ -156,11 +163,11 @@ def bench_assembly(name: str, steps: int, states: int, seed: int) -> dict:
     curves = {str(s): np.maximum.accumulate(inertia_eigenvalue_samples(model, max(CURVE_COUNTS), s))
               for s in CURVE_SEEDS}
     g = deployment.gains
-    anchor_us = _us(np.concatenate([anchor_ns, anchor_after_ns]), 50)
+    anchor_us, half = _us(anchor_ns, 50), len(anchor_ns) // 2
     return {
         "dof": model.dof,
         "pinocchio_anchor_us_p50": anchor_us,
-        "pinocchio_anchor_before_after_us_p50": [_us(anchor_ns, 50), _us(anchor_after_ns, 50)],
+        "pinocchio_anchor_halves_us_p50": [_us(anchor_ns[:half], 50), _us(anchor_ns[half:], 50)],
         "step_us_p50": _us(step_ns, 50), "step_us_p99": _us(step_ns, 99),
         "step_over_anchor": round(_us(step_ns, 50) / anchor_us, 2),
         "bound_exact_us_p50": _us(bound_ns["exact"], 50), "bound_exact_us_p99": _us(bound_ns["exact"], 99),
