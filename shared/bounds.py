@@ -276,7 +276,7 @@ class ExactHull(_Bound):
         if self._sigmoid is not None:
             self._sigmoid_qd[:] = qd
             self._sigmoid.nominal(qd, self._sigmoid_s0, self._scratch)
-        self._regressor[:] = self.regressor_scale(qd, y)
+        self._regressor.fill(self.regressor_scale(qd, y))
         np.abs(self._Wt, out=self._absWt)
         return np.dot(self._WW, self._combine, out=self._out)
 

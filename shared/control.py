@@ -434,7 +434,7 @@ class Controller:
         work = np.zeros((9, n))
         self._xi, self._terms, self._measured = work[0:3], work[0:4], work[3:9]  # xi = (int e, e, de), eq. 15
         self._inputs = work[3:8].reshape(-1)  # qdd_d, q, qd, q_d, qd_d (a view)
-        self._ie, self._e, _, self._qdd_d, self._q, self._qd, self._q_d, self._qd_d, self._integral = work
+        self._ie, _, _, self._qdd_d, self._q, self._qd, self._q_d, self._qd_d, self._integral = work
         # eq. 15 over the rows (qdd_d, q, qd, q_d, qd_d, int e so far): e, de, and int e by the rectangle rule
         self._affine = np.array([[0.0, -dt, 0.0, dt, 0.0, 1.0] if gains.integral else [0.0] * 6,
                                  [0.0, -1.0, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0, 1.0, 0.0]])
