@@ -425,9 +425,7 @@ class Controller:
         self._tau_max = model.limits.torque.astype(float)
         self._tau_min = -self._tau_max
         self.max_step = model.limits.torque_rate * dt  # (n,) N m per command; inf: no rate limit
-        self._reach = np.array([-self.max_step, self.max_step])
-        self._window = np.empty((2, n))  # (lower, upper) of the next command
-        self._lower, self._upper = self._window
+        self._lower, self._upper = np.empty(n), np.empty(n)  # the window of the next command
         self._applied = np.zeros(n)  # the last command (the rate limit's start)
         self._bound_method = settings.bound_method if deployment.bound is not None else ""
         # the workspace: rows (int e candidate, e, de, qdd_d | q, qd, q_d, qd_d, int e so far)
@@ -470,7 +468,8 @@ class Controller:
         every point between them); (None, True, flags) if ``wanted`` is not finite. The command is a
         new array."""
         # eq. 4: the input u a plant really applies, bounded in value and in rate
-        np.add(self._reach, self._applied, out=self._window)  # (lower, upper)
+        np.subtract(self._applied, self.max_step, out=self._lower)  # (two contiguous calls: faster than one broadcast)
+        np.add(self._applied, self.max_step, out=self._upper)
         held = np.minimum(wanted, self._tau_max, out=self._held)  # what saturation alone would command
         np.maximum(held, self._tau_min, out=held)
         tau = np.maximum(held, self._lower)
