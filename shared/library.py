@@ -73,6 +73,22 @@ class GazSigmoid:
         return p1 / (1.0 + np.exp(-p2 * (qd + p3))) - p1 / (1.0 + np.exp(-p2 * p3))
 
     @staticmethod
+    def evaluator(params: np.ndarray):
+        """``evaluate`` for fixed ``params`` (k, 3) with its constant term computed once: ``f(qd, out)``
+        writes the same values, bit for bit (the same operations in the same order), into ``out`` (k,)."""
+        p1, neg_p2, p3 = params[..., 0].copy(), -params[..., 1], params[..., 2].copy()
+        offset = p1 / (1.0 + np.exp(neg_p2 * p3))
+
+        def f(qd: np.ndarray, out: np.ndarray) -> None:
+            np.add(qd, p3, out=out)
+            np.multiply(neg_p2, out, out=out)
+            np.exp(out, out=out)
+            np.add(1.0, out, out=out)
+            np.divide(p1, out, out=out)
+            np.subtract(out, offset, out=out)
+        return f
+
+    @staticmethod
     def enclose(box: Interval, qd: np.ndarray) -> Interval:
         p1, p2, p3 = box[..., 0], box[..., 1], box[..., 2]
         s1 = 1.0 / (1.0 + ia.exp(-(p2 * (p3 + qd))))

@@ -6,8 +6,6 @@ and held constant (zero-order hold) over the ``substeps`` physics steps of one c
 """
 from __future__ import annotations
 
-from dataclasses import replace
-
 import mujoco
 import numpy as np
 
@@ -16,7 +14,7 @@ from .errors import InputError
 from .library import GazSigmoid, ModuleLibrary, perturbed_library
 from .library_loader import load_library
 from .mjcf import mjcf_string
-from .model import RobotModel, build_model, friction_torque
+from .model import RobotModel, build_model
 from .plant_spec import PlantSpec
 from .trajectory import rest_configuration
 
@@ -47,9 +45,10 @@ class Plant:
                                                      f"{assembly.name!r} has {self.dof} joints")
         self._disturbance = np.zeros(self.dof) if not spec.disturbance_nm else np.asarray(spec.disturbance_nm, float)
         self._data = mujoco.MjData(self._mj)
-        # the friction MJCF cannot express (sigmoid), applied as a joint torque; None if there is none
-        sigmoid = tuple(g for g in self.true_model.friction if g.kind == GazSigmoid.kind)
-        self._applied_friction = replace(self.true_model, friction=sigmoid) if sigmoid else None
+        # the friction MJCF cannot express (sigmoid), applied as a joint torque: (joints, evaluator, its output)
+        self._applied_friction = tuple(
+            (_index(g.joints), GazSigmoid.evaluator(g.params.nominal), np.zeros(g.joints.size))
+            for g in self.true_model.friction if g.kind == GazSigmoid.kind)
         self._no_torque = np.zeros(self.dof)
         self._torque_limit = self.true_model.limits.torque
         self.applied_torque = np.zeros(self.dof)  # the clipped torque of the last step
@@ -96,12 +95,12 @@ class Plant:
         self.applied_torque = tau
         data = self._data
         data.ctrl[:] = tau
-        friction = self._applied_friction
+        applied, qvel = data.qfrc_applied, data.qvel
         for _ in range(self.spec.substeps):
-            if friction is None:
-                data.qfrc_applied[:] = self.disturbance(data.time)
-            else:  # evaluated at the state of this substep
-                np.subtract(self.disturbance(data.time), friction_torque(friction, data.qvel), out=data.qfrc_applied)
+            applied[:] = self.disturbance(data.time)
+            for joints, friction, out in self._applied_friction:  # evaluated at the state of this substep
+                friction(qvel[joints], out)
+                applied[joints] = applied[joints] - out
             mujoco.mj_step(self._mj, data)
 
     def _vector(self, x, where: str) -> np.ndarray:
@@ -114,3 +113,10 @@ class Plant:
         if not np.all(np.isfinite(v)):
             raise InputError(where, "must be finite (no NaN or inf)")
         return v
+
+
+def _index(joints: np.ndarray):
+    """Joint indices as a slice where they are contiguous (a view, not a copy), else as they are."""
+    if joints.size and np.array_equal(joints, np.arange(joints[0], joints[0] + joints.size)):
+        return slice(int(joints[0]), int(joints[0]) + joints.size)
+    return joints

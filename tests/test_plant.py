@@ -7,9 +7,9 @@ import pytest
 from shared.assembly import load_assembly
 from shared.dynamics import TOOL_FRAME, gravity_torque, pinocchio_model
 from shared.errors import InputError
-from shared.library import ModelErrorSpec
+from shared.library import GazSigmoid, ModelErrorSpec
 from shared.model import build_model
-from shared.plant import Plant
+from shared.plant import Plant, _index
 from shared.plant_spec import PlantSpec
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")
@@ -222,6 +222,17 @@ def test_sigmoid_friction_is_applied_exactly_at_every_substep(panda):
             mujoco.mj_step(mj, data)
     np.testing.assert_allclose(plant.true_state()[1], data.qvel, rtol=0, atol=1e-12)
     assert np.abs(data.qvel).max() > 0.05  # it moved, so friction mattered
+
+
+def test_the_plants_sigmoid_evaluator_gives_evaluate_bit_for_bit():
+    rng = np.random.default_rng(5)
+    params = np.column_stack([rng.uniform(0.01, 2.0, 9), rng.uniform(1.0, 100.0, 9), rng.uniform(-0.2, 0.2, 9)])
+    f, out = GazSigmoid.evaluator(params), np.empty(9)
+    for qd in (rng.normal(0.0, 2.0, 9), np.zeros(9), np.full(9, 40.0), np.full(9, -40.0), rng.normal(0.0, 1e-9, 9)):
+        f(qd, out)
+        assert np.array_equal(out, GazSigmoid.evaluate(params, qd))
+    assert _index(np.array([2, 3, 4])) == slice(2, 5)  # a view of contiguous joints
+    assert np.array_equal(_index(np.array([0, 2])), [0, 2])
 
 
 @pytest.mark.parametrize("name, rate, q0", [
