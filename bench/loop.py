@@ -471,13 +471,14 @@ def pingpong(duration_s: float, rt_priority: int, cpu_latency_us: int | None) ->
 
 
 CYCLE_STAGES = ("decode", "step", "guard", "encode")  # the controller's ``cycle`` stage: states in hand -> encoded
+SPANS = ("cycle", "answer", "answer_cpu")  # figures that span stages
 
 
 def _stage_sums(breakdown: dict) -> dict:
     """Per service, the p50 of its stages summed: the hop into it (wake) apart from its own work."""
     out = {}
     for service, stages_ in breakdown.items():
-        work = [n for n in (stages_ or {}) if n not in ("wake", "cycle", "tick_late")]
+        work = [n for n in (stages_ or {}) if n not in ("wake", "tick_late", *SPANS)]
         out[service] = {"wake": round((stages_ or {}).get("wake", {}).get("p50_us", 0.0)),
                         "work": round(sum(stages_[n]["p50_us"] for n in work))}
     return out
@@ -489,7 +490,7 @@ def _largest(breakdown: dict | None, quantile: str, among: tuple[str, ...] | Non
     if not breakdown:
         return "no stage timings"
     name, figures = max(((n, f) for n, f in breakdown.items()
-                         if n != "cycle" and f["count"] and (among is None or n in among)),
+                         if n not in SPANS and f["count"] and (among is None or n in among)),
                         key=lambda item: item[1][quantile], default=("none", {quantile: 0.0}))
     return f"{name} {quantile[:3]} {figures[quantile]:.0f} us"
 
@@ -532,7 +533,9 @@ def run(args) -> dict:
         "service_cycle": f"service cycle p50 {service_cycle_p50:.0f} us vs in-process "
                          f"{local['cycle_us']['p50']:.0f} us (paced at the control rate "
                          f"{local['paced_cycle_us']['p50']:.0f} us); controller "
-                         f"{_largest(controller, 'p50_us', CYCLE_STAGES)}",
+                         f"{_largest(controller, 'p50_us', CYCLE_STAGES)}; from the states decoded to the command "
+                         f"put {controller.get('answer', {}).get('p50_us', np.nan):.0f} us p50 on the wall clock, "
+                         f"{controller.get('answer_cpu', {}).get('p50_us', np.nan):.0f} us of the thread's CPU time",
         "lockstep": f"lockstep {ls['realtime_factor']:.2f} vs ping-pong {ls['pingpong_realtime_factor']:.2f}: a "
                     f"period takes {1e6 / (PINGPONG_RATE_HZ * ls['realtime_factor']):.0f} us against a round trip of "
                     f"{1e6 / (PINGPONG_RATE_HZ * ls['pingpong_realtime_factor']):.0f} us; stage p50 sums (us) "

@@ -37,8 +37,9 @@ DIAGNOSTICS_HZ = 50.0
 LIMITED_NOTES = frozenset({"deployment", "trajectory"})  # kinds of cycle notes that hostile input can repeat
 # wake: state put -> the cycle thread holds it; decode; step: reference and controller step; guard:
 # the final check; encode and put: the command's; cycle: states in hand -> command encoded (decode to
-# encode; co-located there is no decode)
-CONTROLLER_STAGES = ("wake", "decode", "step", "guard", "encode", "put", "cycle")
+# encode; co-located there is no decode); answer and answer_cpu: the wall and the thread CPU time from
+# the states decoded to the command put (equal: nothing took the CPU from the cycle meanwhile)
+CONTROLLER_STAGES = ("wake", "decode", "step", "guard", "encode", "put", "cycle", "answer", "answer_cpu")
 
 
 def log(message: str) -> None:
@@ -95,6 +96,7 @@ class CycleHost:
         """One cycle for the states waiting (arrived at perf_counter ``arrival``; ``invalid`` more
         could not be decoded): the command, published, or None."""
         times = self.times
+        entered, entered_cpu = (time.perf_counter(), time.thread_time()) if times is not None else (0.0, 0.0)
         with self.lock:
             self._apply_inbox()
             if invalid:
@@ -118,6 +120,8 @@ class CycleHost:
                     times.record("encode", encoded - stepped)
                     times.record("put", done - encoded)
                     times.record("cycle", encoded - arrival)
+                    times.record("answer", done - entered)
+                    times.record("answer_cpu", time.thread_time() - entered_cpu)
                 if done >= self._next_diagnostics:  # in the slack after the command
                     self._publish_diagnostics(done)
             if self.cycle.notes:
