@@ -161,6 +161,7 @@ def test_auto_redeploys_the_reconfigured_robot(system, monkeypatch):
     assert first_command_of(system, row["deployment_id"]) - topology.time < 2.0  # detection -> first command
     now = wait_for(lambda: (a := active(system))["id"] == row["deployment_id"] and a, "the new deployment active")
     assert now["assembly_name"] == "paper-2" and now["requested_by"] == f"topology:{topology.seq}"
+    assert topology_state(system)["detected"]["deployment_status"] == "active"  # what became of it, now
     assert now["settings"] == before["settings"] and now["plant"] == before["plant"]  # as the running one
     assert now["uncertainty"] == OVERRIDE and before["uncertainty"] is None
     assert httpx.delete(f"{api}/libraries/improv/uncertainty").status_code == 200
