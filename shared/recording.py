@@ -1,7 +1,7 @@
 """MCAP recordings of a robot's bus traffic, for Foxglove: JSON messages with JSON schemas, one
 channel per bus key (``mrrctl/<robot>/state``, ``.../command``, ``.../diagnostics``), and the live
 view's channels (shared/live_view.py: joint states, transforms, robot description, plot-ready
-diagnostics), so that a recording opens with the layout of ``mrrctl view`` (deploy/foxglove/).
+diagnostics, the topology), so that a recording opens with the layout of ``mrrctl view`` (deploy/foxglove/).
 
 ``Recorder`` is the writer, used by ``mrrctl record`` (live, from the bus) and ``mrrctl sim
 --record`` (offline runs, ``record_scenario``: the runs one after another, each as a deployment).
@@ -25,7 +25,7 @@ from .deployment import DeploymentSpec, local_spec
 from .errors import InputError
 from .keys import robot_keys
 from .live_view import LiveView, Payload, ViewChannel
-from .messages import MODES, PLANT_STATUSES, Diagnostics, JointState, TorqueCommand
+from .messages import MODES, PLANT_STATUSES, Diagnostics, JointState, Topology, TorqueCommand
 from .plant import Plant
 from .simulation import Scenario, SimulationResult
 
@@ -100,6 +100,7 @@ class Recorder:
         self._state_times: dict[str, OrderedDict] = {}
         self._view = LiveView()
         self._view_channels: dict[ViewChannel, int] = {}
+        self._topology: tuple | None = None  # (seq, time) of the last topology recorded
         self.counts: dict[str, int] = {}  # messages per topic
         self.bus_messages = 0  # on the bus-key channels
 
@@ -120,6 +121,15 @@ class Recorder:
     def diagnostics(self, msg: Diagnostics, t: float, robot: str | None = None) -> None:
         self._add(msg, robot or self.robot, t, msg.time)
         self._write(self._view.diagnostics(msg, t))
+
+    def topology(self, msg: Topology, t: float) -> bool:
+        """The chain the plant reports, on the live view's /topology; False for one already recorded
+        (the same seq and time: a query's answer repeats the publication)."""
+        if (msg.seq, msg.time) == self._topology:
+            return False
+        self._topology = (msg.seq, msg.time)
+        self._write(self._view.topology(msg, t))
+        return True
 
     def deployment(self, spec: DeploymentSpec, t: float) -> None:
         """The deployment active from ``t`` on: its robot description, joint names, transforms, band."""

@@ -22,7 +22,7 @@ from services.bus import open_session
 from services.cli import main
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand, decode, encode
+from shared.messages import Diagnostics, JointState, Topology, TorqueCommand, decode, encode
 from shared.deployment import deployment_spec, local_spec
 from shared.live_view import TRANSFORMS
 from shared.plant import Plant
@@ -175,7 +175,7 @@ def test_mrrctl_record_writes_what_the_bus_carried(tmp_path):
         _interrupt(proc)
     assert proc.returncode == 0, stderr
     summary = json.loads(stdout.strip().splitlines()[-1])
-    assert summary["rejected"] == {"state": 1, "command": 0, "diagnostics": 0, "deployment": 0}
+    assert summary["rejected"] == {"state": 1, "command": 0, "diagnostics": 0, "deployment": 0, "topology": 0}
     records = _read(out)
     assert _bus_counts(records) == {keys.state: states, keys.command: states, keys.diagnostics: 3}
     assert summary["counts"] == {t: len(v) for t, v in records.items()}
@@ -281,6 +281,13 @@ def test_mrrctl_record_follows_the_deployment_for_the_live_view_channels(tmp_pat
         deployment.put(encode(msg))
         line = next(line for line in proc.stderr if line.startswith("mrrctl record: deployment"))
         assert line.strip() == "mrrctl record: deployment dep-r"
+        chain = session.declare_publisher(keys.topology)
+        wait_for(lambda: chain.matching_status.matching, timeout_s=20.0)
+        chain.put(b"not a topology")  # counted, not recorded
+        reported = Topology(4, time.time(), "improv", list(msg.assembly["modules"]), "plant_sim")
+        chain.put(encode(reported))
+        line = next(line for line in proc.stderr if line.startswith("mrrctl record: topology"))
+        assert line.strip() == "mrrctl record: topology 4"
         for k in range(1, 4):
             state.put(encode(JointState(k, 0.002 * k, q, np.zeros(6), "dep-r")))
         stdout, stderr = proc.communicate(timeout=60)
@@ -290,6 +297,9 @@ def test_mrrctl_record_follows_the_deployment_for_the_live_view_channels(tmp_pat
     assert proc.returncode == 0, stderr
     records = _read(out)
     assert _bus_counts(records) == {keys.state: 3}
+    assert json.loads(stdout.strip().splitlines()[-1])["rejected"]["topology"] == 1
+    (topology,) = [obj for *_, obj in records["/topology"]]  # the live view's channel
+    assert (topology["seq"], topology["modules"], topology["source"]) == (4, reported.modules, "plant_sim")
     (description,) = [obj["data"] for *_, obj in records["/robot_description"]]
     model = deployment_spec(msg).model
     assert f'name="{model.name}"' in description.split("\n")[1]

@@ -1,7 +1,7 @@
 """``mrrctl record OUT.mcap [--robot NAME] [--duration S | --count N]``: record a robot's state,
 command and diagnostics from the bus to MCAP (JSON messages and schemas, one channel per key), for
-Foxglove, with the live view's channels (the deployments followed as ``mrrctl view`` does: the
-layout deploy/foxglove/mrrctl.json opens the file). Stops after S seconds, after N bus messages
+Foxglove, with the live view's channels (the deployments and the plant's topology followed as
+``mrrctl view`` does: the layout deploy/foxglove/mrrctl.json opens the file). Stops after S seconds, after N bus messages
 (state, command and diagnostics together), or on Ctrl-C; prints a JSON summary."""
 from __future__ import annotations
 
@@ -12,14 +12,15 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import zenoh
 
-from services.bus import Mailbox, close_session, follow_deployments, open_session, stop_on_signals
+from services.bus import Mailbox, close_session, follow_deployments, follow_latest, open_session, stop_on_signals
 from shared.deployment import deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, decode
+from shared.messages import DeploymentMsg, Diagnostics, JointState, Topology, TorqueCommand, decode
 from shared.recording import Recorder
 
 
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
     keys = robot_keys(args.robot)
     lock = threading.Lock()
     done = threading.Event()
-    rejected = {"state": 0, "command": 0, "diagnostics": 0, "deployment": 0}
+    rejected = {"state": 0, "command": 0, "diagnostics": 0, "deployment": 0, "topology": 0}
     recorder = Recorder(args.out, args.robot)
 
     def listener(kind: str, cls, add):
@@ -76,6 +77,21 @@ def run(args: argparse.Namespace) -> int:
                                                                          recorder.diagnostics))]
     deployments = Mailbox()
     subscribers += follow_deployments(session, keys, deployments)
+
+    def topology(data: bytes) -> None:
+        """(Zenoh thread) The chain the plant reports, published or answered to our query."""
+        t = time.time()
+        try:
+            msg = decode(data, Topology)
+        except InputError:
+            with lock:
+                rejected["topology"] += 1
+            return
+        with lock:
+            if not done.is_set() and recorder.topology(msg, t):
+                print(f"mrrctl record: topology {msg.seq}", file=sys.stderr, flush=True)
+
+    subscribers += follow_latest(session, keys.topology, keys.alive("plant"), SimpleNamespace(put=topology))
     stop_on_signals(done)
     print(f"mrrctl record: {keys.root}/{{state,command,diagnostics}} -> {args.out}", file=sys.stderr, flush=True)
     deadline = math.inf if args.duration is None else time.monotonic() + args.duration
