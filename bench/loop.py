@@ -58,7 +58,7 @@ from services.cli.deploy import deploy_and_wait
 from services.cli.up import stack_services
 from services.compose import Stack, free_port, highest_rt_priority, lowest_cpu_latency, realtime_threads
 from services.config_api.auth import auth_headers
-from services.runtime import request_cpu_latency, tune_for_latency
+from services.runtime import release_cpu_latency, request_cpu_latency, tune_for_latency
 from shared.cycle import ControlCycle, prepare
 from shared.deployment import build_deployment, deployment_spec, designed, forget_recent, plant_spec_of
 from shared.feasibility import hold_check
@@ -163,7 +163,7 @@ class BenchStack:
             self.session = open_session(port=int(env["MRRCTL_ZENOH_PORT"]))
         self.rt_priority = highest_rt_priority(services) if granted else 0
         self.cpu_latency_us = lowest_cpu_latency(services)  # what the launcher will hold for them, if it may
-        if self.cpu_latency_us is not None and not _release(request_cpu_latency(self.cpu_latency_us)):
+        if self.cpu_latency_us is not None and not release_cpu_latency(request_cpu_latency(self.cpu_latency_us)):
             self.cpu_latency_us = None
         self.out = io.StringIO()
         self.stack = Stack(services, env=env, out=self.out, colour=False,
@@ -288,7 +288,7 @@ def in_process(cycles: int, cpu_latency_us: int | None = None) -> dict:
     try:
         back_to_back, paced = timed(0.0), timed(spec.period_s)
     finally:
-        _release(latency_fd)
+        release_cpu_latency(latency_fd)
     return {"what": "decode + ControlCycle.on_states + encode, the Panda following eq. 32, no bus; paced: one "
                     "cycle per control period", "cycles": cycles, "cycle_us": _percentiles_us(back_to_back),
             "paced_cycle_us": _percentiles_us(paced)}
@@ -377,14 +377,6 @@ def redeploy(redeploys: int, workdir: Path) -> dict:
                     "the wall clock; phases: the POST answered (design made, published), the plant's first state of it"}
 
 
-def _release(latency_fd: int | None) -> bool:
-    """End a ``request_cpu_latency``; whether there was one."""
-    if latency_fd is None:
-        return False
-    os.close(latency_fd)
-    return True
-
-
 class _Echo:
     """bench.echo on a private bus, with a session of this process on the same bus; the CPUs held to
     ``cpu_latency_us`` (None: no request) until ``close``, as the launcher holds them for a stack."""
@@ -408,7 +400,7 @@ class _Echo:
         self._process.terminate()
         self._process.wait(10.0)
         close_session(self.session)
-        _release(self._latency_fd)
+        release_cpu_latency(self._latency_fd)
 
 
 def transport_floor(duration_s: float, rt_priority: int, cpu_latency_us: int | None,

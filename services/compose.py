@@ -53,7 +53,7 @@ from typing import TextIO
 import httpx
 import yaml
 
-from services.runtime import CPU_LATENCY_DEVICE, request_cpu_latency
+from services.runtime import CPU_LATENCY_DEVICE, release_cpu_latency, request_cpu_latency
 from shared.errors import InputError
 
 READY_KINDS = ("log", "http", "liveliness")
@@ -134,21 +134,13 @@ def _cpuset(text: str, where: str) -> frozenset[int]:
     return frozenset(cpus)
 
 
-def _rt_priority(text: str, where: str) -> int:
-    """``"50"`` -> 50; ``""`` or ``"0"`` -> 0 (the normal scheduler)."""
+def _whole_number(text: str, where: str, highest: int, empty, unit: str = ""):
+    """``"50"`` -> 50; ``""`` -> ``empty`` (rt_priority: 0, the normal scheduler; cpu_latency_us: None,
+    no request); InputError for anything but a whole number from 0 to ``highest``."""
     if not text.strip():
-        return 0
-    if not re.fullmatch(r"\d+", text.strip()) or int(text) > MAX_RT_PRIORITY:
-        raise InputError(where, f"must be a whole number from 0 to {MAX_RT_PRIORITY}, got {text!r}")
-    return int(text)
-
-
-def _cpu_latency(text: str, where: str) -> int | None:
-    """``"0"`` -> 0 µs; ``""`` -> None (no request)."""
-    if not text.strip():
-        return None
-    if not re.fullmatch(r"\d+", text.strip()) or int(text) > MAX_CPU_LATENCY_US:
-        raise InputError(where, f"must be a whole number of µs from 0 to {MAX_CPU_LATENCY_US}, got {text!r}")
+        return empty
+    if not re.fullmatch(r"\d+", text.strip()) or int(text) > highest:
+        raise InputError(where, f"must be a whole number{unit} from 0 to {highest}, got {text!r}")
     return int(text)
 
 
@@ -194,12 +186,14 @@ def _service(name: str, data, variables: dict, where: str) -> ServiceSpec:
     grace = data.get("stop_grace_s", 5.0)
     if isinstance(grace, bool) or not isinstance(grace, (int, float)) or not grace > 0:
         raise InputError(f"{where}.stop_grace_s", f"must be a positive number of seconds, got {grace!r}")
-    cpuset = _cpuset(substitute(str(data.get("cpuset", "")), variables, f"{where}.cpuset"), f"{where}.cpuset")
-    def field(key: str, default: str) -> str:
-        return substitute(str(data.get(key, default)), variables, f"{where}.{key}")
+
+    def field(key: str) -> str:
+        return substitute(str(data.get(key, "")), variables, f"{where}.{key}")
     return ServiceSpec(name, command, env, depends, ready, *restart, getattr(signal, stop_name), float(grace),
-                       cpuset, _rt_priority(field("rt_priority", "0"), f"{where}.rt_priority"),
-                       _cpu_latency(field("cpu_latency_us", ""), f"{where}.cpu_latency_us"))
+                       _cpuset(field("cpuset"), f"{where}.cpuset"),
+                       _whole_number(field("rt_priority"), f"{where}.rt_priority", MAX_RT_PRIORITY, 0),
+                       _whole_number(field("cpu_latency_us"), f"{where}.cpu_latency_us", MAX_CPU_LATENCY_US, None,
+                                     " of µs"))
 
 
 def _restart_policy(data: dict, where: str) -> tuple[bool, float, int]:
@@ -422,9 +416,8 @@ class _Running:
             _signal_group(p, signal.SIGKILL)  # anything the service left running in its group
         self._join_reader()
         self.process, self.ready = None, False
-        if self._latency_fd is not None:
-            os.close(self._latency_fd)
-            self._latency_fd = None
+        release_cpu_latency(self._latency_fd)
+        self._latency_fd = None
 
     def _join_reader(self) -> None:
         if self._reader is not None:

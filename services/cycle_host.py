@@ -25,7 +25,7 @@ from typing import Callable, Protocol, Sequence
 import zenoh
 
 from services import bus, stages
-from services.runtime import LimitedLog, leave_realtime, tune_for_latency
+from services.runtime import LimitedLog, background_thread, tune_for_latency
 from shared.cycle import ControlCycle, prepare
 from shared.deployment import DeploymentSpec, build_deployment, deployment_spec
 from shared.errors import InputError
@@ -194,7 +194,6 @@ class CycleHost:
         self._posted.set()
 
     def _build_loop(self) -> None:
-        leave_realtime()
         while not self.stop.is_set():
             data = self._deployments.take(timeout=0.1)
             if data is not None:
@@ -226,9 +225,9 @@ class CycleHost:
                     self._log_notes()
 
     def start(self) -> None:
-        """The builder, watchdog and diagnostics threads (they end when ``stop`` is set)."""
-        for target, name in ((self._build_loop, "deployment-builder"), (self._watch_states, "state-watchdog"),
-                             (self._idle_diagnostics, "diagnostics")):
+        """The builder (off SCHED_FIFO), watchdog and diagnostics threads (they end when ``stop`` is set)."""
+        self._threads.append(background_thread(self._build_loop, "deployment-builder"))
+        for target, name in ((self._watch_states, "state-watchdog"), (self._idle_diagnostics, "diagnostics")):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
             self._threads.append(thread)

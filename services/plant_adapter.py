@@ -28,7 +28,7 @@ import zenoh
 
 from services import stages
 from services.bus import Mailbox, close_session, follow_deployments, on_network_thread, open_session
-from services.runtime import LimitedLog, leave_realtime
+from services.runtime import LimitedLog, background_thread
 from shared.deployment import DeploymentSpec, deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
@@ -117,7 +117,7 @@ class PlantAdapter:
             self._deployments = Mailbox()
             self._inputs = (self.session.declare_subscriber(k.command, on_network_thread(self._command_arrived)),
                             *follow_deployments(self.session, k, self._deployments))
-            threading.Thread(target=self._build_deployments, name=f"plant-{robot}-deployments", daemon=True).start()
+            background_thread(self._build_deployments, f"plant-{robot}-deployments")
         self._stages = stages.serve(self.session, k.stages("plant"), self.times) if self.times else None
         self._token = self.session.liveliness().declare_token(k.alive("plant"))
 
@@ -316,7 +316,6 @@ class PlantAdapter:
 
     def _build_deployments(self) -> None:
         """Worker: the deployments published (and the current one, from config_api); the latest wins."""
-        leave_realtime()
         while not self._closed.is_set():
             data = self._deployments.take(timeout=DEPLOYMENT_POLL_S)
             if data is None:

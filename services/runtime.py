@@ -24,12 +24,23 @@ def tune_for_latency() -> None:
     gc.freeze()
 
 
-def leave_realtime() -> None:
+def _leave_realtime() -> None:
     """The calling thread under the normal scheduler: a background thread of a real-time service (a
     deployment build) inherits its SCHED_FIFO, and would then hold its CPU from the service's loop
     and from everything else on that CPU (config_api answering the POST) until it finishes."""
     if hasattr(os, "SCHED_OTHER") and os.sched_getscheduler(0) != os.SCHED_OTHER:
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))  # Linux: 0 is this thread
+
+
+def background_thread(target, name: str) -> threading.Thread:
+    """``target`` started on a daemon thread that first leaves SCHED_FIFO (``_leave_realtime``): the
+    work of a real-time service that is not its loop (a deployment build, a rebuild)."""
+    def run() -> None:
+        _leave_realtime()
+        target()
+    thread = threading.Thread(target=run, name=name, daemon=True)
+    thread.start()
+    return thread
 
 
 def request_cpu_latency(limit_us: int) -> int | None:
@@ -42,6 +53,14 @@ def request_cpu_latency(limit_us: int) -> int | None:
         return None
     os.write(fd, struct.pack("=i", limit_us))
     return fd
+
+
+def release_cpu_latency(latency_fd: int | None) -> bool:
+    """End a ``request_cpu_latency`` (None: there is none); whether there was one."""
+    if latency_fd is None:
+        return False
+    os.close(latency_fd)
+    return True
 
 
 class LimitedLog:

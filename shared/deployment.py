@@ -60,6 +60,14 @@ class Recent:
             while len(self._items) > self.size:
                 self._items.popitem(last=False)
 
+    def get_or_make(self, key, make):
+        """The value of ``key``, made by ``make()`` and kept if there is none (made outside the lock)."""
+        value = self.get(key)
+        if value is None:
+            value = make()
+            self.put(key, value)
+        return value
+
     def clear(self) -> None:
         with self._lock:
             self._items.clear()
@@ -108,10 +116,7 @@ def deployment_spec(msg: DeploymentMsg) -> DeploymentSpec:
         raise InputError(f"{where} plant.rate_hz", f"{plant.rate_hz} Hz differs from the control rate "
                                                    f"settings.rate_hz = {settings.rate_hz} Hz")
     key = inputs_digest(assembly, uncertainty=msg.uncertainty)
-    model = _models.get(key)
-    if model is None:
-        model = _with_torque_limits(model_for(assembly, msg.uncertainty), where)
-        _models.put(key, model)
+    model = _models.get_or_make(key, lambda: _with_torque_limits(model_for(assembly, msg.uncertainty), where))
     if msg.design is not None and not isinstance(msg.design, dict):
         raise InputError(f"{where} design", "must be an object")
     return DeploymentSpec(msg.id, assembly, settings, plant, msg.uncertainty, model, msg.design, msg)
@@ -216,10 +221,9 @@ def designed(spec: DeploymentSpec) -> tuple[Deployment, dict]:
     design of the same digest is reused (the deployment relabelled, its bound's buffers shared:
     to describe it; a controller builds its own, ``build_deployment``)."""
     digest = spec.digest
-    made = _designs.get(digest)
-    if made is None:
+
+    def make() -> tuple[Deployment, dict]:
         deployment = make_deployment(spec.model, spec.settings, spec.id)
-        made = (deployment, design_of(deployment, digest))
-        _designs.put(digest, made)
-    deployment, design = made
+        return deployment, design_of(deployment, digest)
+    deployment, design = _designs.get_or_make(digest, make)
     return replace(deployment, id=spec.id), copy.deepcopy(design)

@@ -69,13 +69,14 @@ class GazSigmoid:
 
     @staticmethod
     def evaluate(params: np.ndarray, qd: np.ndarray) -> np.ndarray:
-        p1, p2, p3 = params[..., 0], params[..., 1], params[..., 2]
-        return p1 / (1.0 + np.exp(-p2 * (qd + p3))) - p1 / (1.0 + np.exp(-p2 * p3))
+        out = np.empty(np.broadcast_shapes(params.shape[:-1], np.shape(qd)))
+        GazSigmoid.evaluator(params)(qd, out)
+        return out
 
     @staticmethod
     def evaluator(params: np.ndarray):
-        """``evaluate`` for fixed ``params`` (k, 3) with its constant term computed once: ``f(qd, out)``
-        writes the same values, bit for bit (the same operations in the same order), into ``out`` (k,)."""
+        """The friction for fixed ``params`` (k, 3) with its constant term computed once: ``f(qd, out)``
+        writes tau_f at ``qd`` into ``out`` (k,) without allocating."""
         p1, neg_p2, p3 = params[..., 0].copy(), -params[..., 1], params[..., 2].copy()
         offset = p1 / (1.0 + np.exp(neg_p2 * p3))
 

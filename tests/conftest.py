@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import pytest
 
+from shared.deployment import forget_recent
+
 BUS = frozenset({
     "test_api_fuzz", "test_auth", "test_bench_loop", "test_cli_model", "test_colocated", "test_compose",
     "test_config_api", "test_controller_paths", "test_deployed_path", "test_end_to_end", "test_faults",
@@ -26,3 +28,9 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.bus)
         if module in REALTIME:
             item.add_marker(pytest.mark.realtime)
+
+
+@pytest.fixture(autouse=True)
+def _no_recent_deployments():
+    """Every test starts without the recent models and designs (shared.deployment) of the tests before it."""
+    forget_recent()

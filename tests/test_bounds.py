@@ -208,7 +208,7 @@ def test_hot_path_equals_the_checked_path_over_successive_states(case):
         np.testing.assert_allclose(tau0, case.tau(case.pm, data, q, qd, y), rtol=1e-10, atol=1e-10)
         np.testing.assert_array_equal(rho, bound.rho(q, qd, y))
         fresh = ExactHull(case.model, case.d_max)
-        np.testing.assert_allclose(rho, fresh.rho(q, qd, y), rtol=1e-13, atol=0)
+        np.testing.assert_array_equal(rho, fresh.rho(q, qd, y))
         kept.append((tau0, rho))
     for (q, qd, y), (tau0, rho) in zip(case.states[::-1], kept[::-1]):  # the other order: no state carried
         np.testing.assert_array_equal(bound.nominal_and_rho(q, qd, y)[1], rho)

@@ -18,7 +18,7 @@ import pytest
 
 from services.compose import (Stack, StackError, highest_rt_priority, load_compose, lowest_cpu_latency,
                               realtime_threads, substitute)
-from services.runtime import CPU_LATENCY_DEVICE, leave_realtime, request_cpu_latency
+from services.runtime import CPU_LATENCY_DEVICE, background_thread, request_cpu_latency
 from shared.errors import InputError
 from stacks import COMPOSE, gone
 from waiting import wait_for
@@ -173,18 +173,17 @@ def fifo_permitted() -> bool:
 def test_a_background_thread_leaves_sched_fifo_and_the_loop_keeps_it():
     seen = {}
 
-    def background() -> None:
-        seen["before"] = os.sched_getscheduler(0)
-        leave_realtime()
-        seen["after"] = os.sched_getscheduler(0)
+    def record(key: str) -> None:
+        seen[key] = os.sched_getscheduler(0)
 
     with realtime_threads(50) as granted:
-        thread = threading.Thread(target=background)
-        thread.start()
-        thread.join()
+        plain = threading.Thread(target=record, args=("before",))  # what a thread of the service inherits
+        plain.start()
+        plain.join()
+        background_thread(lambda: record("after"), "test-background").join()
         loop_policy = os.sched_getscheduler(0)
     assert seen == {"before": os.SCHED_FIFO if granted else os.SCHED_OTHER, "after": os.SCHED_OTHER}
-    assert loop_policy == (os.SCHED_FIFO if granted else os.SCHED_OTHER)  # only the calling thread changed
+    assert loop_policy == (os.SCHED_FIFO if granted else os.SCHED_OTHER)  # only the background thread changed
 
 
 def test_rt_priority_runs_a_service_and_its_later_threads_under_sched_fifo(tmp_path):

@@ -11,7 +11,7 @@ import sqlite3
 from services.config_api.deployer import Deployer
 from services.config_api.schemas import AssemblyIn
 from services.config_api.store import Store
-from shared.deployment import DESIGN_VERSION, build_deployment, deployment_spec
+from shared.deployment import DESIGN_VERSION, build_deployment, deployment_spec, forget_recent
 from shared.messages import DeploymentMsg, Diagnostics, decode
 from test_config_api import PAPER_2, RecordingLink
 
@@ -61,6 +61,7 @@ def test_a_stored_design_of_an_older_version_is_redesigned_on_restart(tmp_path, 
     link.on_diagnostics(diagnostics(first.id))
     current = store.deployment(first.id).design
     store.close()
+    forget_recent()  # a restarted config_api: its redesign is made anew, not this process's recent one
     old = {**current, "version": DESIGN_VERSION - 1, "digest": "0" * 64,  # the fields version 1 had
            "gains": {k: v for k, v in current["gains"].items() if k not in ("q_diag", "lambda_min_min", "omega_requested")}}
     old.pop("warnings", None), old.pop("xi_bound", None)

@@ -224,13 +224,16 @@ def test_sigmoid_friction_is_applied_exactly_at_every_substep(panda):
     assert np.abs(data.qvel).max() > 0.05  # it moved, so friction mattered
 
 
-def test_the_plants_sigmoid_evaluator_gives_evaluate_bit_for_bit():
+def test_the_plants_sigmoid_evaluator_gives_the_formula_bit_for_bit():
+    """Gaz et al.'s tau_f = p1 / (1 + exp(-p2 (qd + p3))) - p1 / (1 + exp(-p2 p3)), written out here."""
     rng = np.random.default_rng(5)
     params = np.column_stack([rng.uniform(0.01, 2.0, 9), rng.uniform(1.0, 100.0, 9), rng.uniform(-0.2, 0.2, 9)])
+    p1, p2, p3 = params.T
     f, out = GazSigmoid.evaluator(params), np.empty(9)
     for qd in (rng.normal(0.0, 2.0, 9), np.zeros(9), np.full(9, 40.0), np.full(9, -40.0), rng.normal(0.0, 1e-9, 9)):
         f(qd, out)
-        assert np.array_equal(out, GazSigmoid.evaluate(params, qd))
+        formula = p1 / (1.0 + np.exp(-p2 * (qd + p3))) - p1 / (1.0 + np.exp(-p2 * p3))
+        assert np.array_equal(out, formula) and np.array_equal(GazSigmoid.evaluate(params, qd), formula)
     assert _index(np.array([2, 3, 4])) == slice(2, 5)  # a view of contiguous joints
     assert np.array_equal(_index(np.array([0, 2])), [0, 2])
 

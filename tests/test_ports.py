@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import socket
 from contextlib import contextmanager
+from pathlib import Path
 
 import httpx
 
@@ -63,7 +64,8 @@ def test_free_ports_lie_below_the_ephemeral_range_and_never_repeat():
     from services import compose
     ports = [compose.free_port() for _ in range(300)]
     assert len(set(ports)) == len(ports)
-    assert all(1024 <= p < compose._ephemeral_low() for p in ports)
+    ephemeral_low = int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])  # Linux's own
+    assert all(1024 <= p < ephemeral_low for p in ports)
     for port in ports[:20]:  # free now
         with socket.socket() as s:
             s.bind(("127.0.0.1", port))

@@ -14,8 +14,6 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-import zenoh
-
 from services.bus import Mailbox, close_session, follow_deployments, follow_latest, open_session, stop_on_signals
 from shared.deployment import deployment_spec
 from shared.errors import InputError
@@ -54,10 +52,11 @@ def run(args: argparse.Namespace) -> int:
     recorder = Recorder(args.out, args.robot)
 
     def listener(kind: str, cls, add):
-        def received(sample: zenoh.Sample) -> None:
+        """``put(bytes)``: a message of ``kind`` decoded and recorded with ``add(msg, t)`` (refusals counted)."""
+        def received(data: bytes) -> None:
             t = time.time()
             try:
-                msg = decode(sample.payload.to_bytes(), cls)
+                msg = decode(data, cls)
             except InputError:
                 with lock:
                     rejected[kind] += 1
@@ -70,28 +69,23 @@ def run(args: argparse.Namespace) -> int:
                     done.set()
         return received
 
+    def topology(msg: Topology, t: float) -> None:
+        if recorder.topology(msg, t):  # a query's answer repeats the publication
+            print(f"mrrctl record: topology {msg.seq}", file=sys.stderr, flush=True)
+
     session = open_session(args.zenoh)
-    subscribers = [session.declare_subscriber(keys.state, listener("state", JointState, recorder.state)),
-                   session.declare_subscriber(keys.command, listener("command", TorqueCommand, recorder.command)),
-                   session.declare_subscriber(keys.diagnostics, listener("diagnostics", Diagnostics,
-                                                                         recorder.diagnostics))]
+
+    def subscribe(key: str, kind: str, cls, add):
+        put = listener(kind, cls, add)
+        return session.declare_subscriber(key, lambda sample: put(sample.payload.to_bytes()))
+
+    subscribers = [subscribe(keys.state, "state", JointState, recorder.state),
+                   subscribe(keys.command, "command", TorqueCommand, recorder.command),
+                   subscribe(keys.diagnostics, "diagnostics", Diagnostics, recorder.diagnostics)]
     deployments = Mailbox()
     subscribers += follow_deployments(session, keys, deployments)
-
-    def topology(data: bytes) -> None:
-        """(Zenoh thread) The chain the plant reports, published or answered to our query."""
-        t = time.time()
-        try:
-            msg = decode(data, Topology)
-        except InputError:
-            with lock:
-                rejected["topology"] += 1
-            return
-        with lock:
-            if not done.is_set() and recorder.topology(msg, t):
-                print(f"mrrctl record: topology {msg.seq}", file=sys.stderr, flush=True)
-
-    subscribers += follow_latest(session, keys.topology, keys.alive("plant"), SimpleNamespace(put=topology))
+    subscribers += follow_latest(session, keys.topology, keys.alive("plant"),
+                                 SimpleNamespace(put=listener("topology", Topology, topology)))
     stop_on_signals(done)
     print(f"mrrctl record: {keys.root}/{{state,command,diagnostics}} -> {args.out}", file=sys.stderr, flush=True)
     deadline = math.inf if args.duration is None else time.monotonic() + args.duration

@@ -189,10 +189,7 @@ class Deployer:
         """(a worker thread) ``checked(draft)`` and whether it can hold itself: ``hold_check``'s
         warnings, those of a recent request of the same inputs reused."""
         spec = checked(draft)
-        holding = self._held.get(spec.digest)
-        if holding is None:
-            holding = hold_check(spec.model, spec.settings, self.max_joints)
-            self._held.put(spec.digest, holding)
+        holding = self._held.get_or_make(spec.digest, lambda: hold_check(spec.model, spec.settings, self.max_joints))
         return spec, list(holding)
 
     def diagnostics_arrived(self, msg: Diagnostics) -> None:

@@ -131,6 +131,7 @@ class TopologyRow:
     status: str
     reason: str | None
     deployment_id: str | None
+    deployment_status: str | None = None  # that deployment's status now (read with the row, not stored in it)
 
 
 @dataclass(frozen=True)
@@ -330,15 +331,15 @@ class Store:
         return self.topology(row_id)
 
     def topology(self, row_id: int) -> TopologyRow | None:
-        return self._one_topology("SELECT * FROM topologies WHERE id = ?", (row_id,))
+        return self._one_topology(f"{_TOPOLOGIES} WHERE t.id = ?", (row_id,))
 
     def pending_topology(self) -> TopologyRow | None:
-        return self._one_topology("SELECT * FROM topologies WHERE status = 'pending' ORDER BY id DESC LIMIT 1", ())
+        return self._one_topology(f"{_TOPOLOGIES} WHERE t.status = 'pending' ORDER BY t.id DESC LIMIT 1", ())
 
     def topologies(self, limit: int) -> list[TopologyRow]:
         """The newest first."""
         with self._lock:
-            rows = self._db.execute("SELECT * FROM topologies ORDER BY id DESC LIMIT ?", (limit,)).fetchall()
+            rows = self._db.execute(f"{_TOPOLOGIES} ORDER BY t.id DESC LIMIT ?", (limit,)).fetchall()
         return [_topology_row(r) for r in rows]
 
     def _one_topology(self, sql: str, params: tuple) -> TopologyRow | None:
@@ -379,7 +380,13 @@ def _deployment_row(row: sqlite3.Row) -> DeploymentRow:
         design=json.loads(row["design"]) if "design" in row.keys() and row["design"] is not None else None)
 
 
+# the topologies with their deployments' status now
+_TOPOLOGIES = ("SELECT t.*, d.status AS deployment_status FROM topologies t "
+               "LEFT JOIN deployments d ON d.id = t.deployment_id")
+
+
 def _topology_row(row: sqlite3.Row) -> TopologyRow:
     return TopologyRow(id=row["id"], seq=row["seq"], detected=row["detected"], library=row["library"],
                        modules=json.loads(row["modules"]), source=row["source"], received=row["received"],
-                       status=row["status"], reason=row["reason"], deployment_id=row["deployment_id"])
+                       status=row["status"], reason=row["reason"], deployment_id=row["deployment_id"],
+                       deployment_status=row["deployment_status"])

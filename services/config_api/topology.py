@@ -170,17 +170,12 @@ class TopologyFollower:
 
     def state(self) -> "TopologyState":
         policy, updated, updated_by = self.policy()
-        history = [self._out(r) for r in self.store.topologies(HISTORY)]
+        history = [TopologyOut(**asdict(r)) for r in self.store.topologies(HISTORY)]
         pending = self.store.pending_topology()
         return TopologyState(robot=self.keys.robot, policy=policy, policy_updated=updated,
                              policy_updated_by=updated_by, detected=history[0] if history else None,
-                             pending=None if pending is None else self._out(pending),
+                             pending=None if pending is None else TopologyOut(**asdict(pending)),
                              history=history, dropped=dict(self.dropped))
-
-    def _out(self, row: TopologyRow) -> "TopologyOut":
-        """A row with the status its deployment has now (a controller may refuse it after it was made)."""
-        deployment = None if row.deployment_id is None else self.store.deployment(row.deployment_id, with_design=False)
-        return TopologyOut(**asdict(row), deployment_status=None if deployment is None else deployment.status)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -11,13 +11,12 @@ new topology (SimPlant publishes it).
 """
 from __future__ import annotations
 
-import threading
 import time
 
 import numpy as np
 
 from services.bus import Mailbox
-from services.runtime import LimitedLog, leave_realtime
+from services.runtime import LimitedLog, background_thread
 from shared.deployment import DeploymentSpec, deployment_spec
 from shared.errors import InputError
 from shared.messages import DeploymentMsg, ReconfigureRequest, decode
@@ -39,13 +38,12 @@ class Reconfigurer:
         adapter = sim.adapter
         self._sub = adapter.session.declare_subscriber(adapter.keys.reconfigure,
                                                        lambda sample: self._requests.put(sample.payload.to_bytes()))
-        threading.Thread(target=self._work, name="plant-reconfigure", daemon=True).start()
+        background_thread(self._work, "plant-reconfigure")  # a rebuild must not hold the plant's CPU from its loop
 
     def entities(self) -> tuple:
         return (self._sub,)
 
     def _work(self) -> None:
-        leave_realtime()  # a rebuild must not hold the plant's CPU from its loop
         while not self.sim.stop.is_set():
             data = self._requests.take(timeout=POLL_S)
             if data is not None:
