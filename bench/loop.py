@@ -58,6 +58,7 @@ from services.cli.deploy import deploy_and_wait
 from services.cli.up import stack_services
 from services.compose import Stack, free_port, highest_rt_priority, lowest_cpu_latency, realtime_threads
 from services.config_api.auth import auth_headers
+from services.cycle_host import CYCLE_PARTS, SPAN_STAGES
 from services.runtime import release_cpu_latency, request_cpu_latency, tune_for_latency
 from shared.cycle import ControlCycle, prepare
 from shared.deployment import build_deployment, deployment_spec, designed, forget_recent, plant_spec_of
@@ -462,15 +463,13 @@ def pingpong(duration_s: float, rt_priority: int, cpu_latency_us: int | None) ->
     return {"round_trips_per_s": (n1 - n0) / (t1 - t0), "realtime_factor": (n1 - n0) / PINGPONG_RATE_HZ / (t1 - t0)}
 
 
-CYCLE_STAGES = ("decode", "step", "guard", "encode")  # the controller's ``cycle`` stage: states in hand -> encoded
-SPANS = ("cycle", "answer", "answer_cpu")  # figures that span stages
 
 
 def _stage_sums(breakdown: dict) -> dict:
     """Per service, the p50 of its stages summed: the hop into it (wake) apart from its own work."""
     out = {}
     for service, stages_ in breakdown.items():
-        work = [n for n in (stages_ or {}) if n not in ("wake", "tick_late", *SPANS)]
+        work = [n for n in (stages_ or {}) if n not in ("wake", "tick_late", *SPAN_STAGES)]
         out[service] = {"wake": round((stages_ or {}).get("wake", {}).get("p50_us", 0.0)),
                         "work": round(sum(stages_[n]["p50_us"] for n in work))}
     return out
@@ -482,7 +481,7 @@ def _largest(breakdown: dict | None, quantile: str, among: tuple[str, ...] | Non
     if not breakdown:
         return "no stage timings"
     name, figures = max(((n, f) for n, f in breakdown.items()
-                         if n not in SPANS and f["count"] and (among is None or n in among)),
+                         if n not in SPAN_STAGES and f["count"] and (among is None or n in among)),
                         key=lambda item: item[1][quantile], default=("none", {quantile: 0.0}))
     return f"{name} {quantile[:3]} {figures[quantile]:.0f} us"
 
@@ -525,7 +524,7 @@ def run(args) -> dict:
         "service_cycle": f"service cycle p50 {service_cycle_p50:.0f} us vs in-process "
                          f"{local['cycle_us']['p50']:.0f} us (paced at the control rate "
                          f"{local['paced_cycle_us']['p50']:.0f} us); controller "
-                         f"{_largest(controller, 'p50_us', CYCLE_STAGES)}; from the states decoded to the command "
+                         f"{_largest(controller, 'p50_us', CYCLE_PARTS)}; from the states decoded to the command "
                          f"put {controller.get('answer', {}).get('p50_us', np.nan):.0f} us p50 on the wall clock, "
                          f"{controller.get('answer_cpu', {}).get('p50_us', np.nan):.0f} us of the thread's CPU time",
         "lockstep": f"lockstep {ls['realtime_factor']:.2f} vs ping-pong {ls['pingpong_realtime_factor']:.2f}: a "

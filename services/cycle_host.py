@@ -39,7 +39,9 @@ LIMITED_NOTES = frozenset({"deployment", "trajectory"})  # kinds of cycle notes 
 # the final check; encode and put: the command's; cycle: states in hand -> command encoded (decode to
 # encode; co-located there is no decode); answer and answer_cpu: the wall and the thread CPU time from
 # the states decoded to the command put (equal: nothing took the CPU from the cycle meanwhile)
-CONTROLLER_STAGES = ("wake", "decode", "step", "guard", "encode", "put", "cycle", "answer", "answer_cpu")
+CYCLE_PARTS = ("decode", "step", "guard", "encode")  # the stages the ``cycle`` span covers
+SPAN_STAGES = ("cycle", "answer", "answer_cpu")  # figures that span stages
+CONTROLLER_STAGES = ("wake", *CYCLE_PARTS, "put", *SPAN_STAGES)
 
 
 def log(message: str) -> None:
