@@ -3,7 +3,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 
-.PHONY: venv run test bench clean
+.PHONY: venv run test test-busy bench clean
 
 $(BIN)/mrrctl: pyproject.toml requirements.lock
 	$(PY) -m venv $(VENV)
@@ -18,6 +18,9 @@ run: venv
 
 test: venv
 	$(BIN)/python -m pytest -p randomly  # random order (pytest-randomly; the seed is printed)
+
+test-busy: venv
+	$(BIN)/python -m bench.busy --runs $(or $(RUNS),1)  # the suite beside CPU and memory hogs (bench/busy.py)
 
 bench: venv
 	$(BIN)/mrrctl bench control --json

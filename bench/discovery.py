@@ -18,7 +18,7 @@ from pathlib import Path
 
 import httpx
 
-from services.bus import close_session, open_session, wait_alive
+from services.bus import close_session, open_session
 from services.cli.deploy import deploy_and_wait
 from services.cli.up import stack_services
 from services.compose import Stack, free_port
@@ -46,7 +46,7 @@ def discovery(swaps: int = 4) -> dict:
         env = {**os.environ, "MRRCTL_ZENOH_PORT": str(bus_port), "PYTHONUNBUFFERED": "1"}
         session = open_session(port=bus_port)
         stack = Stack(stack_services(keys.robot, "lockstep", api_port, Path(tmp) / "d.sqlite3"), env=env,
-                      out=(out := io.StringIO()), colour=False, liveliness=lambda key: wait_alive(session, key, 0.0))
+                      out=(out := io.StringIO()), colour=False, session=session)
         api, headers = f"http://127.0.0.1:{api_port}", auth_headers()
         topologies: list[Topology] = []
         commands: dict[str, float] = {}  # deployment id -> wall-clock arrival of its first command

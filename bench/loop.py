@@ -15,7 +15,8 @@ them, beside what this machine's bus and one process allow. Every ratio compares
 - ``in_process``: the same control cycle in this process, no bus: decode of the state, the cycle
   (reference, step, guard), encode of the command, over ``--cycles`` periods of the Panda following
   eq. 32 on the MuJoCo plant (whose step is not timed), back to back and again paced at the control
-  rate (``paced_cycle_us``: a sleep to the next period between cycles, as the service waits for states).
+  rate (``paced_cycle_us``: a sleep to the next period between cycles, as the service waits for states;
+  ``paced_missed``: the periods a cycle overran, not slept for).
 - ``lockstep``: paper-5 at 500 Hz following its named trajectory for ``--lockstep-s`` wall seconds:
   simulated seconds per wall second (read from the diagnostics), beside ``pingpong_realtime_factor``:
   the same for a zero-work ping-pong of state-sized samples with ``bench.echo`` over a bus of the
@@ -168,7 +169,7 @@ class BenchStack:
             self.cpu_latency_us = None
         self.out = io.StringIO()
         self.stack = Stack(services, env=env, out=self.out, colour=False,
-                           liveliness=lambda key: wait_alive(self.session, key, 0.0))
+                           session=self.session)
         self.api = f"http://127.0.0.1:{self.api_port}"
 
     def __enter__(self) -> "BenchStack":
@@ -265,34 +266,60 @@ def in_process(cycles: int, cpu_latency_us: int | None = None) -> dict:
     tune_for_latency()
     seq = 1
 
-    def timed(period: float) -> np.ndarray:
+    def cycle_once() -> float:
         nonlocal seq
-        took, next_tick = np.zeros(cycles), time.perf_counter()
-        for k in range(-1, cycles):
-            q, qd = plant.measure()
-            seq += 1
-            data = encode(JointState(seq, plant.time, q, qd, spec.id))
-            start = time.perf_counter()
-            command = cycle.on_states((decode(data, JointState),), start)
-            encode(command)
-            if k >= 0:
-                took[k] = time.perf_counter() - start
-            elif cycle.mode == "hold":
-                cycle.on_trajectory(TrajectoryRequest("named", name="paper"))
-            plant.step(command.tau)
-            next_tick += period
-            if period and next_tick > time.perf_counter():
-                time.sleep(next_tick - time.perf_counter())
+        q, qd = plant.measure()
+        seq += 1
+        data = encode(JointState(seq, plant.time, q, qd, spec.id))
+        start = time.perf_counter()
+        command = cycle.on_states((decode(data, JointState),), start)
+        encode(command)
+        took = time.perf_counter() - start
+        if cycle.mode == "hold":
+            cycle.on_trajectory(TrajectoryRequest("named", name="paper"))
+        plant.step(command.tau)
         return took
 
     latency_fd = None if cpu_latency_us is None else request_cpu_latency(cpu_latency_us)
     try:
-        back_to_back, paced = timed(0.0), timed(spec.period_s)
+        cycle_once()  # the first cycle (the request to follow eq. 32) is not timed
+        back_to_back, _ = paced_timings(cycle_once, cycles, 0.0)
+        paced, overruns = paced_timings(cycle_once, cycles, spec.period_s)
     finally:
         release_cpu_latency(latency_fd)
     return {"what": "decode + ControlCycle.on_states + encode, the Panda following eq. 32, no bus; paced: one "
                     "cycle per control period", "cycles": cycles, "cycle_us": _percentiles_us(back_to_back),
-            "paced_cycle_us": _percentiles_us(paced)}
+            "paced_cycle_us": _percentiles_us(paced), "paced_missed": overruns}
+
+
+class Pacer:
+    """Ticks every ``period`` s from now on: ``wait()`` sleeps to the next one. A tick already past when
+    it is waited for (the work overran its period) is not slept for and counts in ``missed``; more than
+    a period behind, the ticks start again from now (no burst of catching up)."""
+
+    def __init__(self, period: float):
+        self.period, self.next, self.missed = period, time.perf_counter(), 0
+
+    def wait(self) -> None:
+        self.next += self.period
+        delay = self.next - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+            return
+        self.missed += 1
+        if delay < -self.period:
+            self.next = time.perf_counter()
+
+
+def paced_timings(work, cycles: int, period: float) -> tuple[np.ndarray, int]:
+    """``work()`` (returning the seconds it timed) ``cycles`` times, one per ``period`` (0: back to
+    back): the timings and the periods it overran."""
+    took, pacer = np.zeros(cycles), Pacer(period)
+    for k in range(cycles):
+        took[k] = work()
+        if period:
+            pacer.wait()
+    return took, pacer.missed
 
 
 def redeploy_work(names=("paper-2", "paper-5")) -> dict:
@@ -417,12 +444,9 @@ def transport_floor(duration_s: float, rt_priority: int, cpu_latency_us: int | N
         sub = echo.on_pong(lambda sample: back.setdefault(int.from_bytes(sample.payload.to_bytes()[:8], "little"),
                                                            time.perf_counter()))
         period, warmup = 1.0 / rate_hz, int(WARMUP_S * rate_hz)
-        next_tick = time.perf_counter()
+        pacer = Pacer(period)
         for k in range(warmup + int(duration_s * rate_hz)):
-            next_tick += period
-            delay = next_tick - time.perf_counter()
-            if delay > 0:
-                time.sleep(delay)
+            pacer.wait()
             if k >= warmup:
                 sent[k] = time.perf_counter()
             echo.ping.put(k.to_bytes(8, "little") + echo.padding)

@@ -29,7 +29,7 @@ import numpy as np
 
 from bench.loop import assembly_body
 from bench.stalls import StallProbe
-from services.bus import close_session, on_network_thread, open_session, wait_alive
+from services.bus import close_session, on_network_thread, open_session
 from services.cli.up import stack_services
 from services.compose import Stack, free_port, highest_rt_priority, realtime_threads
 from shared.control import ControlSettings
@@ -194,7 +194,7 @@ def soak(seconds: float, workdir: Path, watchdog_periods: int | None = None) -> 
     try:
         for robot, _ in ROBOTS:
             stack = Stack(services[robot], env=env, out=out, colour=False,
-                          liveliness=lambda key: wait_alive(session, key, 0.0))
+                          session=session)
             stack.start()
             stacks.append((robot, stack))
             watches[robot] = Watch(session, robot, stamp=robot == ROBOTS[0][0])

@@ -88,6 +88,15 @@ class StallProbe:
         """The longest stall (s) recorded that overlaps the monotonic interval [t0, t1]; 0 if none."""
         return max((gap for end, gap, _ in self.stalls if end >= t0 and end - gap <= t1), default=0.0)
 
+    def lost_within(self, t0: float, t1: float) -> float:
+        """The time (s) one CPU lost to stalls overlapping the monotonic interval [t0, t1], the most of
+        any CPU: what a thread that did not move between CPUs may have been held up by in all."""
+        lost: dict[int, float] = {}
+        for end, gap, cpu in self.stalls:
+            if end >= t0 and end - gap <= t1:
+                lost[cpu] = lost.get(cpu, 0.0) + gap
+        return max(lost.values(), default=0.0)
+
     def summary(self, limit_s: float) -> dict:
         """The stalls seen, and how many reached ``limit_s`` (e.g. a watchdog's time)."""
         gaps = [gap for _, gap, _ in self.stalls]

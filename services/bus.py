@@ -116,6 +116,43 @@ def wait_alive(session: zenoh.Session, key: str, timeout_s: float) -> bool:
         time.sleep(0.05)
 
 
+class LivelinessWatch:
+    """Which liveliness tokens are on the bus now, answered at once (no query): the first ``alive(key)``
+    of a key declares a liveliness subscriber for it (with history: tokens already there count), whose
+    callbacks keep the answer current. ``close`` undeclares them."""
+
+    def __init__(self, session: zenoh.Session):
+        self._session, self._lock = session, threading.Lock()
+        self._alive: dict[str, set[str]] = {}  # key asked for -> the token keys alive under it
+        self._subscribers: list = []
+
+    def alive(self, key: str) -> bool:
+        with self._lock:
+            known = key in self._alive
+            if not known:
+                self._alive[key] = set()
+        if not known:  # (outside the lock: the history may be delivered before the declaration returns)
+            subscriber = self._session.liveliness().declare_subscriber(
+                key, lambda sample: self._changed(key, sample), history=True)
+            with self._lock:
+                self._subscribers.append(subscriber)
+        with self._lock:
+            return bool(self._alive[key])
+
+    def _changed(self, key: str, sample) -> None:
+        with self._lock:
+            tokens = self._alive[key]
+            if sample.kind == zenoh.SampleKind.PUT:
+                tokens.add(str(sample.key_expr))
+            else:
+                tokens.discard(str(sample.key_expr))
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+        self._subscribers = []
+
+
 def wait_matching(publisher: zenoh.Publisher, timeout_s: float) -> bool:
     """Whether a subscriber of ``publisher``'s key is known to its session within ``timeout_s`` (a
     put from a session just opened is lost before that)."""

@@ -53,6 +53,7 @@ from typing import TextIO
 import httpx
 import yaml
 
+from services.bus import LivelinessWatch
 from services.runtime import CPU_LATENCY_DEVICE, release_cpu_latency, request_cpu_latency
 from shared.errors import InputError
 
@@ -61,6 +62,7 @@ _VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 _SERVICE_KEYS = {"command", "environment", "depends_on", "ready", "restart", "stop_signal", "stop_grace_s", "cpuset",
                 "rt_priority", "cpu_latency_us", "restart_backoff_s", "restart_limit_per_minute"}
 _RESTART_KEYS = ("restart_backoff_s", "restart_limit_per_minute")  # only with restart: on-failure
+HTTP_CHECK_TIMEOUT_S = 0.2  # an http ready check waits no longer (the supervisor looks at every service in turn)
 RESTART_WINDOW_S = 60.0  # restart_limit_per_minute counts the restarts within this window
 MAX_RESTART_BACKOFF_S = 60.0
 MAX_RESTARTS_PER_MINUTE = 100
@@ -442,9 +444,10 @@ class Stack:
     """The services of a compose file as running processes: ``start``, ``supervise``, ``stop``."""
 
     def __init__(self, services: tuple[ServiceSpec, ...], *, env: dict | None = None, out: TextIO | None = None,
-                 colour: bool | None = None, liveliness=None):
-        """``liveliness(key) -> bool`` answers liveliness checks (e.g. a Zenoh session's
-        liveliness().get); it is needed only if a service's ready check uses one."""
+                 colour: bool | None = None, session=None):
+        """``session``: the Zenoh session that answers liveliness ready checks (needed only if a
+        service's ready check is one): at once, from the tokens it sees (services.bus.LivelinessWatch),
+        so that no check holds up the supervision of the other services."""
         self.out = out or sys.stdout
         if colour is None:
             colour = self.out.isatty() and "NO_COLOR" not in os.environ
@@ -457,7 +460,7 @@ class Stack:
             if colour:
                 prefix = f"\x1b[{_COLOURS[k % len(_COLOURS)]}m{prefix}\x1b[0m"
             self.services.append(_Running(s, prefix, self.out, self._lock, env))
-        self._liveliness = liveliness
+        self._liveliness = None if session is None else LivelinessWatch(session)
         self._width = width
 
     def say(self, text: str) -> None:
@@ -481,12 +484,12 @@ class Stack:
             return r.matched.is_set()
         if check.kind == "http":
             try:
-                return httpx.get(check.target, timeout=0.5).is_success
+                return httpx.get(check.target, timeout=HTTP_CHECK_TIMEOUT_S).is_success
             except httpx.HTTPError:
                 return False
         if self._liveliness is None:
             raise StackError(f"service {r.spec.name}: a liveliness ready check needs a bus session")
-        return self._liveliness(check.target)
+        return self._liveliness.alive(check.target)
 
     def start(self, stop: threading.Event | None = None) -> None:
         """Start every service once its dependencies are ready; return when all are ready.

@@ -12,7 +12,9 @@ service and the offline simulation both run it, state by state.
   wrong joint count or deployment id, from a plant in its safe stop, or out of order are dropped and
   counted by reason, and states passed over (superseded, or lost on the bus) count as "skipped".
   A state already answered (a lockstep plant re-publishing it) gets the same command again.
-- Reference: hold; TrajectoryRequest "named" / "move" / "hold" (``on_trajectory``); streamed
+- Reference: hold; TrajectoryRequest "named" / "move" / "hold" (``on_trajectory``: one that comes
+  before the first state waits for it; what became of each request with an id is in the diagnostics'
+  ``motions``); streamed
   setpoints (``on_reference``: within the limits, hold when they stop for STREAM_TIMEOUT_S);
   ``follow`` a given trajectory (the offline runs).
 - Command: the controller's step (eqs. 6-28, with the torque-rate limit inside it, so that the
@@ -37,7 +39,8 @@ import numpy as np
 from .control import Controller, Deployment, Reference, make_controller
 from .deployment import DeploymentSpec
 from .errors import InputError
-from .messages import DeploymentMsg, Diagnostics, JointState, ReferenceSetpoint, TorqueCommand, TrajectoryRequest
+from .messages import (MAX_MOTIONS, DeploymentMsg, Diagnostics, JointState, ReferenceSetpoint, TorqueCommand,
+                       TrajectoryRequest)
 from .model import Limits, RobotModel
 from .motion import move_to, named_trajectory
 from .safety import guard_torque
@@ -119,13 +122,14 @@ class ControlCycle:
         self._reported: dict[str, int] = {}  # flag_counts at the last diagnostics
         self._accepted = frozenset()  # deployment ids whose states the active deployment serves
         self._ready: Active | None = None  # built, waiting for the next cycle boundary
-        self._motion = None  # (Active, mode, trajectory | None, request | None), applied at the next state
+        self._motion = None  # (Active, request | None, (mode, trajectory) | None: made at the first state), applied at the next state
         self._setpoint = None  # (Active, Reference): the latest valid streamed setpoint
         self._last_tau: np.ndarray | None = None  # the last command (the rate limit's start)
         self._last_valid: float | None = None  # time of the last valid state; None: watchdog not armed
         self._state_fault = False  # the watchdog fired; the next valid state recovers
         self._watch_paused = False  # a deployment for another robot is being built (the plant reloads)
         self._fault_resume: TrajectoryRequest | None = None  # what runs again after the recovery
+        self.motions: list[list[str]] = []  # [id, status, reason] of the latest requests with an id
         self._restart(None, 1)
 
     def _restart(self, resume: TrajectoryRequest | None, stream_timeout_cycles: int) -> None:
@@ -197,7 +201,8 @@ class ControlCycle:
         return True
 
     def on_trajectory(self, request: TrajectoryRequest) -> None:
-        """A motion request, applied at the next state; InputError (flagged) if it cannot run."""
+        """A motion request, applied at the next state; before the first state, made at that state from
+        its position. InputError (flagged, and reported ``refused``) if it cannot run."""
         active = self._ready or self.active
         try:
             if active is None:
@@ -205,23 +210,34 @@ class ControlCycle:
             if request.target is not None and len(request.target) != active.model.dof:
                 raise InputError("trajectory request target", f"needs {active.model.dof} joint positions")
             start = np.asarray(self.q_d if len(self.q_d) else self.q, dtype=float)
-            if request.kind != "hold" and start.size != active.model.dof:
-                raise InputError("trajectory request", "no state received yet")
-            if request.kind == "named":
-                trajectory = named_trajectory(request.name, active.model, start, self.named)
-                self._motion = (active, "trajectory", trajectory, request)
-            elif request.kind == "move":
-                move = move_to(start, request.target, active.model.limits, request.duration_s)
-                self._motion = (active, "move", move, request)
-            else:
-                self._motion = (active, "hold", None, request)
-        except InputError:
+            planned = self._plan(request, active, start) if start.size == active.model.dof else None
+        except InputError as e:
             self.flag("trajectory_refused")
+            self._report(request, "refused", str(e))
             raise
+        if self._motion is not None:
+            self._report(self._motion[1], "superseded", "another motion request came before it started")
+        self._motion = (active, request, planned)
+        self._report(request, "waiting", "" if planned else "waiting for the first state")
+
+    def _plan(self, request: TrajectoryRequest, active: Active, start: np.ndarray) -> tuple[str, Trajectory | None]:
+        """(mode, trajectory) of ``request`` from ``start``; InputError if it cannot run."""
+        if request.kind == "named":
+            return "trajectory", named_trajectory(request.name, active.model, start, self.named)
+        if request.kind == "move":
+            return "move", move_to(start, request.target, active.model.limits, request.duration_s)
+        return "hold", None
+
+    def _report(self, request: TrajectoryRequest | None, status: str, reason: str = "") -> None:
+        """What became of ``request`` (one with an id), for the diagnostics' ``motions``."""
+        if request is None or not request.id:
+            return
+        self.motions = [m for m in self.motions if m[0] != request.id][-(MAX_MOTIONS - 1):]
+        self.motions.append([request.id, status, reason])
 
     def follow(self, trajectory: Trajectory) -> None:
         """Follow ``trajectory`` from the next state on (its time 0 at that state's time)."""
-        self._motion = (self._ready or self.active, "trajectory", trajectory, None)
+        self._motion = (self._ready or self.active, None, ("trajectory", trajectory))
 
     def on_reference(self, sp: ReferenceSetpoint) -> None:
         """A streamed setpoint: followed if within the limits of the active robot."""
@@ -318,15 +334,8 @@ class ControlCycle:
             self.hold = hold_at(state.q)
             self.resume_at = state.time + SETTLE_S
         motion, self._motion = self._motion, None
-        if motion is not None and motion[0] is active:
-            _, mode, trajectory, request = motion
-            self.resume = None
-            if mode == "hold":
-                self.mode = "hold"
-                if len(self.q_d):
-                    self.hold = hold_at(self.q_d)
-            else:
-                self.mode, self.trajectory, self.request, self.t0 = mode, trajectory, request, state.time
+        if motion is not None:
+            self._start(motion, state, active)
         setpoint, self._setpoint = self._setpoint, None
         if setpoint is not None and setpoint[0] is active:
             self.mode, self.stream, self.stream_age, self.resume = "stream", setpoint[1], 0, None
@@ -359,6 +368,30 @@ class ControlCycle:
                 self.mode, self.trajectory, self.request, self.t0 = "trajectory", trajectory, request, state.time
                 return trajectory.sample(0.0)
         return self.hold
+
+    def _start(self, motion, state: JointState, active: Active) -> None:
+        """Apply a motion posted since the last cycle (one made for another deployment is superseded)."""
+        owner, request, planned = motion
+        if owner is not active:
+            self._report(request, "superseded", f"deployment {active.id!r} took over before it started")
+            return
+        if planned is None:  # posted before the first state: it starts here
+            try:
+                planned = self._plan(request, active, np.asarray(state.q))
+            except InputError as e:
+                self.flag("trajectory_refused")
+                self.notes.append(("trajectory", f"trajectory request refused: {e}"))
+                self._report(request, "refused", str(e))
+                return
+        mode, trajectory = planned
+        self.resume = None
+        if mode == "hold":
+            self.mode = "hold"
+            if len(self.q_d):
+                self.hold = hold_at(self.q_d)
+        else:
+            self.mode, self.trajectory, self.request, self.t0 = mode, trajectory, request, state.time
+        self._report(request, "started")
 
     # -- the state watchdog --------------------------------------------------------------------
     def check_watchdog(self, now: float) -> tuple[bool, float]:
@@ -412,4 +445,5 @@ class ControlCycle:
             flags=sorted(name for name, n in counts.items() if n != reported.get(name, 0)),
             dof=active.model.dof if active else 0,
             q=q if len(q) == len(q_d) else [], q_d=q_d if len(q) == len(q_d) else [],
-            rate_limited=self.rate_limited, xi_bound=d.xi_bound if d else 0.0, flag_counts=counts)
+            rate_limited=self.rate_limited, xi_bound=d.xi_bound if d else 0.0, flag_counts=counts,
+            motions=[list(m) for m in self.motions])

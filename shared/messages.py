@@ -26,6 +26,10 @@ MAX_MODULES = 200  # module IDs in one chain (an assembly's limit)
 _LIBRARY_NAME = re.compile(r"[A-Za-z0-9_-]{0,64}")
 MODES = ("idle", "hold", "trajectory", "move", "stream", "fault")
 TRAJECTORY_KINDS = ("named", "move", "hold")
+# what became of a motion request (Diagnostics.motions): "waiting" (accepted: it starts at the next
+# state, or at the first one), "started" (its first cycle ran), "refused" (why: the reason),
+# "superseded" (another request or deployment took over before it started)
+MOTION_STATUSES = ("waiting", "started", "refused", "superseded")
 # the plant's command input: "ok" (commands applied), "waiting" (deployed, no command yet: brakes on),
 # "safe_stop" (the command watchdog fired: braking; only a fresh deployment or a ResumeRequest leaves it)
 PLANT_STATUSES = ("ok", "waiting", "safe_stop")
@@ -62,6 +66,7 @@ class TrajectoryRequest:
     name: str | None = None  # for "named"
     target: list[float] | None = None  # for "move"
     duration_s: float | None = None
+    id: str = ""  # the sender's name for it, echoed in Diagnostics.motions (optional on the wire)
 
 
 @dataclass(frozen=True)
@@ -95,6 +100,14 @@ class Diagnostics:
     # how often each flag was raised since the controller started (optional on the wire: {}); ``flags`` lists
     # those raised since its previous sample, so a lost sample loses them there but not here (``flags_raised``)
     flag_counts: dict[str, int] = field(default_factory=dict)
+    # the latest motion requests that carried an id, oldest first: [id, status, reason] (MOTION_STATUSES;
+    # optional on the wire: [])
+    motions: list[list[str]] = field(default_factory=list)
+
+
+def motion_outcome(msg: Diagnostics, request_id: str) -> tuple[str, str] | None:
+    """(status, reason) of the motion request ``request_id`` as ``msg`` reports it, or None."""
+    return next(((status, reason) for rid, status, reason in reversed(msg.motions) if rid == request_id), None)
 
 
 def flags_raised(before: Diagnostics | None, after: Diagnostics) -> dict[str, int]:
@@ -264,6 +277,23 @@ def _defaulted(check, default):
     return defaulted
 
 
+MAX_MOTIONS = 8  # motion requests a Diagnostics message reports
+
+
+def _motions(v, path) -> list[list[str]]:
+    if type(v) is not list or len(v) > MAX_MOTIONS:
+        raise _Bad(path, f"must be a list of at most {MAX_MOTIONS} [id, status, reason] entries")
+    out = []
+    for k, entry in enumerate(v):
+        if type(entry) is not list or len(entry) != 3:
+            raise _Bad(f"{path}[{k}]", "must be an [id, status, reason] list")
+        rid, status, reason = (_str(x, f"{path}[{k}][{j}]") for j, x in enumerate(entry))
+        if status not in MOTION_STATUSES:
+            raise _Bad(f"{path}[{k}][1]", f"{status!r} is not one of {list(MOTION_STATUSES)}")
+        out.append([rid, status, reason])
+    return out
+
+
 def _module_ids(v, path) -> list[str]:
     if type(v) is not list or not 0 < len(v) <= MAX_MODULES:
         got = f"{len(v)} entries" if type(v) is list else type(v).__name__
@@ -352,7 +382,8 @@ _SPECS = {
                                                     ("qdd", _array)), ("q", "qd", "qdd")),
     TrajectoryRequest: _Spec("trajectory_request", (("kind", _str), ("name", _optional(_str)),
                                                     ("target", _optional(_floats)),
-                                                    ("duration_s", _optional(_float))),
+                                                    ("duration_s", _optional(_float)),
+                                                    ("id", _defaulted(_str, ""))),
                              ("target",), check=_check_trajectory),
     Diagnostics: _Spec("diagnostics", (
         ("time", _float), ("deployment_id", _str), ("mode", _str), ("kappa_c", _float), ("kappa_eff", _float),
@@ -360,7 +391,7 @@ _SPECS = {
         ("loop_us_p99", _float), ("missed_deadlines", _count), ("cycles", _count), ("dropped", _counts),
         ("flags", _strings), ("dof", _joint_count), ("q", _joint_values), ("q_d", _joint_values),
         ("rate_limited", _defaulted(_count, 0)), ("xi_bound", _defaulted(_float, 0.0)),
-        ("flag_counts", _defaulted(_counts, dict))), ("q", "q_d"),
+        ("flag_counts", _defaulted(_counts, dict)), ("motions", _defaulted(_motions, list))), ("q", "q_d"),
         check=_check_diagnostics),
     ResumeRequest: _Spec("resume_request", (("reason", _defaulted(_str, "")),), ()),
     Topology: _Spec("topology", (("seq", _count), ("time", _float), ("library", _library_name),

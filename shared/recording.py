@@ -58,7 +58,8 @@ SCHEMAS = {
         "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT},
         "flags": {"type": "array", "items": _STRING}, "dof": {"type": "integer", "minimum": 1},
         "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT, "xi_bound": _NUMBER,
-        "flag_counts": {"type": "object", "additionalProperties": _COUNT}}),
+        "flag_counts": {"type": "object", "additionalProperties": _COUNT},
+        "motions": {"type": "array", "items": {"type": "array", "items": _STRING, "minItems": 3, "maxItems": 3}}}),
 }
 _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnostics"}
 

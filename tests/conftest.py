@@ -13,7 +13,7 @@ BUS = frozenset({
     "test_config_api", "test_controller_paths", "test_deployed_path", "test_end_to_end", "test_faults",
     "test_feasibility", "test_franka_adapter", "test_hostile_messages", "test_multihost", "test_persistence",
     "test_plant_contract", "test_plant_sim_paths", "test_ports", "test_ranges", "test_recording", "test_ros2_adapter",
-    "test_services_loop", "test_stalls", "test_supervision", "test_topology", "test_view", "test_zenoh_security",
+    "test_services_loop", "test_stalls", "test_supervision", "test_topology", "test_up", "test_view", "test_zenoh_security",
 })
 REALTIME = frozenset({
     "test_bench_loop", "test_controller_paths", "test_faults", "test_hostile_messages", "test_multihost",

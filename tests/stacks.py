@@ -2,6 +2,7 @@
 that a process is gone."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from contextlib import contextmanager
 import io
@@ -13,12 +14,13 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import zenoh
 
-from services.bus import close_session, load_config, wait_alive
+from services.bus import close_session, load_config
 from services.cli.up import COMPOSE_FILE as COMPOSE
 from services.cli.up import stack_services
 from services.compose import Stack, StackError, free_port
@@ -28,8 +30,9 @@ from shared.simulation import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV plant and control settings
-__all__ = ["COMPOSE", "ROOT", "PrivateBus", "anchored_session", "ServiceProcesses", "free_port", "gone", "running_config_api", "SCENARIO", "scenario_deployment", "service_processes", "shipped_stack", "started_stack", "stop_and_check",
-           "wait_gone"]
+__all__ = ["COMPOSE", "ROOT", "Launcher", "PrivateBus", "anchored_session", "ServiceProcesses", "children", "free_port",
+           "gone", "launched", "mrrctl_up", "running_config_api", "SCENARIO", "scenario_deployment", "service_processes",
+           "shipped_stack", "started_stack", "stop_and_check", "wait_gone"]
 
 
 def gone(pid: int) -> bool:
@@ -104,7 +107,7 @@ def shipped_stack(bus: PrivateBus, robot: str, db: Path, api_port: int, only: tu
         services = tuple(dataclasses.replace(s, depends_on=()) for s in services if s.name in only)
     out = io.StringIO()
     stack = Stack(services, env=bus.env, out=out, colour=False,
-                  liveliness=lambda key: wait_alive(bus.session, key, 0.0))
+                  session=bus.session)
     return stack, out
 
 
@@ -228,3 +231,98 @@ def running_config_api(robot: str, db: Path, tokens: str):
             assert wait_gone(pids), out.getvalue()
     finally:
         bus.close()
+
+
+def children(pid: int) -> list[int]:
+    """The pids of the processes whose parent is ``pid``."""
+    kids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        kids.append(int(entry))
+            except (FileNotFoundError, ProcessLookupError):
+                pass
+    return kids
+
+
+class Launcher:
+    """A running ``mrrctl up --lockstep``: the process, its output lines and when each arrived (monotonic)."""
+
+    def __init__(self, bus: PrivateBus, robot: str, port: int, db: Path, options: tuple[str, ...]):
+        self.up = subprocess.Popen([sys.executable, "-m", "services.cli.main", "up", "--lockstep", "--robot", robot,
+                                    "--port", str(port), "--db", str(db), *options],
+                                   env=bus.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self.lines: list[str] = []
+        self.times: list[float] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.up.stdout:
+            self.times.append(time.monotonic())
+            self.lines.append(line)
+
+    def when(self, text: str, after: int = 0) -> float | None:
+        """When (monotonic) the first line from index ``after`` on that contains ``text`` arrived, or None."""
+        return next((self.times[k] for k in range(after, len(self.lines)) if text in self.lines[k]), None)
+
+    def wait_said(self, text: str, after: int = 0, timeout_s: float = 90.0) -> float:
+        """Until a line from index ``after`` on contains ``text`` (the launcher still running): when it came."""
+        deadline = time.monotonic() + timeout_s
+        while (t := self.when(text, after)) is None:
+            if self.up.poll() is not None or time.monotonic() > deadline:
+                raise AssertionError(f"mrrctl up never said {text!r}:\n" + "".join(self.lines))
+            time.sleep(0.02)
+        return t
+
+    def service_pid(self, module: str) -> int:
+        """The pid of the launcher's child running ``python -m <module>``, 0 if there is none."""
+        for pid in children(self.up.pid):
+            try:
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    if module.encode() in f.read().split(b"\0"):
+                        return pid
+            except FileNotFoundError:
+                continue
+        return 0
+
+    def close(self) -> list[int]:
+        """SIGINT (the launcher stops what it runs), SIGKILL to it and its services if it does not end
+        in time; the pids of its services, to check that they are gone."""
+        services = children(self.up.pid)
+        if self.up.poll() is None:
+            self.up.send_signal(signal.SIGINT)
+            try:
+                self.up.wait(30)
+            except subprocess.TimeoutExpired:
+                self.up.kill()
+                self.up.wait()
+                for pid in services:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, signal.SIGKILL)
+        self._reader.join(5)
+        return services
+
+
+@contextmanager
+def launched(bus: PrivateBus, robot: str, port: int, db: Path, *options: str):
+    """``mrrctl up --lockstep`` on the private bus, just started: yields its Launcher. On leaving it is
+    stopped (SIGINT, else SIGKILL with its services); none of its services may be left."""
+    launcher = Launcher(bus, robot, port, db, options)
+    services = []
+    try:
+        yield launcher
+    finally:
+        services = launcher.close()
+    assert wait_gone(services), "".join(launcher.lines)
+
+
+@contextmanager
+def mrrctl_up(bus: PrivateBus, robot: str, port: int, db: Path, *options: str):
+    """``launched``, once it runs (its services started and the assembly deployed): yields the launcher
+    process, its output lines so far and its services' pids."""
+    with launched(bus, robot, port, db, *options) as launcher:
+        launcher.wait_said("running; Ctrl-C stops everything")
+        yield launcher.up, launcher.lines, children(launcher.up.pid)

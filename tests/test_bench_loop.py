@@ -2,13 +2,29 @@
 belong to the benchmark, and this machine is shared)."""
 from __future__ import annotations
 
+import time
 from types import SimpleNamespace
 
 import pytest
 
-from bench.loop import TARGETS, run
+from bench.loop import TARGETS, paced_timings, run
 from services.cycle_host import CONTROLLER_STAGES
 from services.plant_adapter import PLANT_STAGES
+
+
+def test_paced_timing_finishes_and_counts_the_cycles_that_overran_their_period():
+    period, slow = 0.002, {3, 7, 8}
+    calls = []
+
+    def work() -> float:
+        calls.append(len(calls))
+        if calls[-1] in slow:  # a cycle three periods long
+            time.sleep(3 * period)
+        return 1e-6 * calls[-1]
+    took, missed = paced_timings(work, 12, period)
+    assert len(calls) == 12 and took[5] == pytest.approx(5e-6)
+    assert len(slow) <= missed <= 12  # each overrun counted (a stall of this machine may add some)
+    assert paced_timings(work, 3, 0.0)[1] == 0  # back to back: nothing to overrun
 
 
 @pytest.mark.slow

@@ -9,7 +9,6 @@ import httpx
 import numpy as np
 import pytest
 
-from services.bus import wait_alive
 from services.cli.deploy import deploy_and_wait
 from services.cli.up import stack_services
 from services.compose import Stack
@@ -30,7 +29,7 @@ def system(tmp_path_factory):
     services = stack_services(ROBOT, "lockstep", port, tmp_path_factory.mktemp("colo") / "colo.sqlite3",
                               co_located=True)
     out = io.StringIO()
-    stack = Stack(services, env=bus.env, out=out, colour=False, liveliness=lambda key: wait_alive(bus.session, key, 0.0))
+    stack = Stack(services, env=bus.env, out=out, colour=False, session=bus.session)
     keys = robot_keys(ROBOT)
     recorders = {name: Recorder(bus.session, key, cls) for name, key, cls in
                  (("states", keys.state, JointState), ("commands", keys.command, TorqueCommand),

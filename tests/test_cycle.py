@@ -9,8 +9,9 @@ from shared.assembly import load_assembly
 from shared.cycle import SETTLE_S, STREAM_TIMEOUT_S, ControlCycle, prepare
 from shared.deployment import build_deployment, deployment_spec
 from shared.errors import InputError
-from shared.messages import DeploymentMsg, JointState, ReferenceSetpoint, TrajectoryRequest, flags_raised
-from shared.motion import scenario_trajectories
+from shared.messages import (MAX_MOTIONS, DeploymentMsg, JointState, ReferenceSetpoint, TrajectoryRequest,
+                             flags_raised, motion_outcome)
+from shared.motion import named_trajectory, scenario_trajectories
 from shared.trajectory import rest_configuration
 
 FAST = {"mc_samples": 50, "watchdog_periods": 10}
@@ -251,17 +252,47 @@ def test_a_move_reaches_its_target_then_holds(paper5, named):
     np.testing.assert_allclose(run.cycle.q_d, target, atol=1e-12)
 
 
-def test_a_request_that_cannot_run_is_refused_and_flagged(paper5, named):
+def test_a_request_that_cannot_run_is_refused_flagged_and_reported(paper5, named):
     run = Run(fresh(paper5), named)
-    with pytest.raises(InputError, match="no state received yet"):
-        run.cycle.on_trajectory(TrajectoryRequest("named", "paper"))
     run.cycle_once()
     with pytest.raises(InputError, match="unknown trajectory"):
-        run.cycle.on_trajectory(TrajectoryRequest("named", "nonesuch"))
+        run.cycle.on_trajectory(TrajectoryRequest("named", "nonesuch", id="a"))
     with pytest.raises(InputError, match="joint positions"):
-        run.cycle.on_trajectory(TrajectoryRequest("move", target=[0.0]))
-    assert "trajectory_refused" in run.cycle.diagnostics().flags
+        run.cycle.on_trajectory(TrajectoryRequest("move", target=[0.0], id="b"))
+    diagnostics = run.cycle.diagnostics()
+    assert "trajectory_refused" in diagnostics.flags and diagnostics.flag_counts["trajectory_refused"] == 2
+    assert motion_outcome(diagnostics, "a")[0] == "refused" and "unknown trajectory 'nonesuch'" in \
+        motion_outcome(diagnostics, "a")[1]
+    assert motion_outcome(diagnostics, "b")[0] == "refused" and "joint positions" in motion_outcome(diagnostics, "b")[1]
     assert run.cycle.mode == "hold"
+
+
+def test_a_request_before_the_first_state_starts_at_that_state(paper5, named):
+    run = Run(fresh(paper5), named)
+    run.cycle.on_trajectory(TrajectoryRequest("named", "paper", id="early"))  # no state yet: it waits
+    assert motion_outcome(run.cycle.diagnostics(), "early") == ("waiting", "waiting for the first state")
+    first = run.state(q=run.q + 0.01)
+    run.cycle.on_state(first, run.t)
+    assert run.cycle.mode == "trajectory" and run.cycle.t0 == first.time
+    assert motion_outcome(run.cycle.diagnostics(), "early") == ("started", "")
+    expected = named_trajectory("paper", paper5.model, first.q, named)  # made from that state's position
+    np.testing.assert_array_equal(run.cycle.q_d, expected.sample(0.0).q)
+    assert "trajectory_refused" not in run.cycle.flag_counts
+
+
+def test_a_waiting_request_is_superseded_by_a_later_one_or_a_new_deployment(paper5, named):
+    run = Run(fresh(paper5), named)
+    run.cycle.on_trajectory(TrajectoryRequest("named", "paper", id="one"))
+    run.cycle.on_trajectory(TrajectoryRequest("hold", id="two"))
+    run.cycle.deploy(fresh(paper5))  # built for the active one: a new deployment takes over before it starts
+    run.cycle_once()
+    diagnostics = run.cycle.diagnostics()
+    assert motion_outcome(diagnostics, "one")[0] == "superseded"
+    assert motion_outcome(diagnostics, "two") == ("superseded", "deployment 'p5' took over before it started")
+    assert run.cycle.mode == "hold"
+    for k in range(12):  # the diagnostics report the latest few only
+        run.cycle.on_trajectory(TrajectoryRequest("hold", id=f"h{k}"))
+    assert [m[0] for m in run.cycle.diagnostics().motions] == [f"h{k}" for k in range(12 - MAX_MOTIONS, 12)]
 
 
 def test_an_exception_in_the_cycle_faults_until_the_next_deployment(paper5, named):

@@ -1,21 +1,13 @@
 """The whole system as separate processes on a private Zenoh bus: plant_sim (lockstep), controller and
-config_api of deploy/compose.yaml, driven over HTTP and watched on the bus; then ``mrrctl up``."""
+config_api of deploy/compose.yaml, driven over HTTP and watched on the bus (``mrrctl up``: test_up.py)."""
 from __future__ import annotations
 
-import contextlib
 import json
-import os
-import signal
-import subprocess
-import sys
-import threading
-from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
 
-from services.bus import close_session, open_session
 from services.cli.deploy import deploy_and_wait
 from services.cli.main import main as mrrctl
 from shared.assembly import load_assembly
@@ -24,18 +16,13 @@ from shared.messages import Diagnostics, JointState
 from shared.model import build_model
 from shared.motion import named_trajectory, scenario_trajectories
 from shared.simulation import load_scenario, run
-from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, started_stack, wait_gone
-from waiting import Recorder, wait_for
+from stacks import ROOT, STALL_TOLERANT, PrivateBus, started_stack, wait_gone
+from waiting import Recorder, first, wait_for
 
 ROBOT = "e2e"
 SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV conditions: plant and control settings
 SCENARIO_JSON = json.loads((ROOT / "deploy" / "scenarios" / "paper-assemblies.json").read_text())
 TRACK_S = 4.0  # simulated seconds of the named trajectory compared with the offline run
-
-
-def first(collector: Recorder, predicate, timeout_s: float, start: int = 0):
-    """The first message from index ``start`` on that satisfies ``predicate``."""
-    return wait_for(lambda: next((m for m in collector.items[start:] if predicate(m)), None), timeout_s=timeout_s)
 
 
 @pytest.fixture(scope="module")
@@ -204,118 +191,3 @@ def test_move_ends_at_the_target_and_out_of_limit_is_refused(system, deployed):
     # and so is the robot, within 0.02 rad per joint over the second after the move (the PID with
     # Coulomb friction settles slowly; measurement noise is 4e-4 rad)
     assert np.abs(np.mean([d.q for d in after], axis=0) - target).max() < 0.02
-
-
-def children(pid: int) -> list[int]:
-    kids = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
-                        kids.append(int(entry))
-            except (FileNotFoundError, ProcessLookupError):
-                pass
-    return kids
-
-
-@contextlib.contextmanager
-def mrrctl_up(bus: PrivateBus, robot: str, port: int, db: Path, *options: str):
-    """``mrrctl up --lockstep`` on the private bus, running (its services started and the assembly
-    deployed): yields the launcher, its output lines so far and its services' pids. On leaving, a
-    launcher still running is killed with its services; none of them may be left."""
-    up = subprocess.Popen([sys.executable, "-m", "services.cli.main", "up", "--lockstep", "--robot", robot,
-                           "--port", str(port), "--db", str(db), *options],
-                          env=bus.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    lines: list[str] = []
-    reader = threading.Thread(target=lambda: lines.extend(up.stdout), daemon=True)
-    reader.start()
-    services = []
-    try:
-        wait_for(lambda: up.poll() is not None or any("running; Ctrl-C stops everything" in line for line in lines),
-                 "mrrctl up running", timeout_s=90.0, poll_s=0.1)
-        assert up.poll() is None, "".join(lines)
-        services = children(up.pid)
-        yield up, lines, services
-    finally:
-        if up.poll() is None:  # the test failed with the launcher running: its services die with it
-            services = services or children(up.pid)
-            up.kill()
-            up.wait()
-            for pid in services:
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-        reader.join(5)
-    assert wait_gone(services), "".join(lines)
-
-
-def test_mrrctl_up_lockstep_deploys_and_stops_on_sigint(tmp_path):
-    bus = PrivateBus()
-    port = free_port()
-    try:
-        with mrrctl_up(bus, "e2e-up", port, tmp_path / "up.sqlite3") as (up, lines, services):
-            diagnostics = Recorder(bus.session, robot_keys("e2e-up").diagnostics, Diagnostics)
-            assert len(services) == 3
-            active = httpx.get(f"http://127.0.0.1:{port}/deployment").json()["active"]
-            assert active["assembly_name"] == "paper-5"
-            seen = first(diagnostics, lambda d: d.deployment_id == active["id"] and d.cycles > 100, 30.0)
-            assert seen.dof == 6
-            diagnostics.close()
-            up.send_signal(signal.SIGINT)
-            assert up.wait(30) == 0, "".join(lines)
-    finally:
-        bus.close()
-    assert "stopped" in lines[-1]
-
-
-def test_mrrctl_up_secure_runs_every_service_with_its_identity_on_the_tls_bus(tmp_path):
-    bus = PrivateBus(session=False)  # the secure stack takes the anchor port, over TLS
-    port, certdir, keys = free_port(), tmp_path / "pki", robot_keys("e2e-secure")
-    try:
-        with mrrctl_up(bus, "e2e-secure", port, tmp_path / "secure.sqlite3", "--secure", str(certdir)) \
-                as (up, lines, services):
-            assert any(f"secure bus: identities created in {certdir}" in line for line in lines), "".join(lines)
-            configs = {}
-            for pid in services:
-                with open(f"/proc/{pid}/environ", "rb") as f:
-                    env = dict(v.split(b"=", 1) for v in f.read().split(b"\0") if b"=" in v)
-                with open(f"/proc/{pid}/cmdline", "rb") as f:
-                    name = f.read().split(b"\0")[2].decode().rsplit(".", 1)[1]  # python -m services.<name>
-                configs[name] = env[b"MRRCTL_ZENOH_CONFIG"].decode()
-            assert configs == {"plant_sim": str(certdir / "plant.json5"),
-                               "controller": str(certdir / "controller.json5"),
-                               "config_api": str(certdir / "config_api.json5")}
-            client = open_session(certdir / "client.json5", port=bus.port)
-            plain_session = open_session(port=bus.port)  # a plain-TCP peer on the same port
-            try:
-                diagnostics = Recorder(client, keys.diagnostics, Diagnostics)
-                plain = Recorder(plain_session, keys.diagnostics, Diagnostics)
-                seen = first(diagnostics, lambda d: d.mode == "trajectory" and d.cycles > 100, 30.0)
-                assert seen.dof == 6 and seen.deployment_id
-                assert plain.items == [] and list(plain_session.info.peers_zid()) == []
-                diagnostics.close()
-                plain.close()
-            finally:
-                close_session(client)
-                close_session(plain_session)
-            up.send_signal(signal.SIGINT)
-            assert up.wait(30) == 0, "".join(lines)
-        # the second start reads the identities made by the first
-        with mrrctl_up(bus, "e2e-secure", port, tmp_path / "secure.sqlite3", "--secure", str(certdir),
-                       "--assembly", "none") as (up, lines, _):
-            assert any(f"secure bus: identities read from {certdir}" in line for line in lines), "".join(lines)
-            up.send_signal(signal.SIGINT)
-            assert up.wait(30) == 0, "".join(lines)
-    finally:
-        bus.close()
-
-
-def test_mrrctl_up_secure_refuses_a_service_without_a_bus_identity(tmp_path, capsys, monkeypatch):
-    monkeypatch.setenv("MRRCTL_TOKEN_FILE", str(tmp_path / "token"))
-    compose = tmp_path / "compose.yaml"
-    compose.write_text("services:\n  plant: {command: [x]}\n  logger: {command: [x]}\n")
-    assert mrrctl(["up", "--compose", str(compose), "--secure", str(tmp_path / "pki"), "--assembly", "none"]) == 2
-    assert "--secure: service(s) ['logger'] have no bus identity" in capsys.readouterr().err
-    assert not (tmp_path / "pki").exists()

@@ -18,7 +18,8 @@ import httpx
 import numpy as np
 import yaml
 
-from services.cli.up import COMPOSE_FILE
+from bench.stalls import StallProbe
+from services.cli.up import COMPOSE_FILE, stack_services
 from services.config_api.auth import auth_headers
 from shared.cycle import ControlCycle, prepare
 from shared.deployment import build_deployment, deployment_spec
@@ -26,11 +27,12 @@ from shared.keys import robot_keys
 from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, flags_raised
 from shared.motion import scenario_trajectories
 from shared.trajectory import rest_configuration
-from stacks import ROOT, PrivateBus, free_port
-from test_end_to_end import children, mrrctl_up
+from stacks import ROOT, PrivateBus, children, free_port, launched, mrrctl_up
 from waiting import Recorder, wait_for
 
 PAPER_2 = json.loads((ROOT / "deploy" / "assemblies" / "paper-2.json").read_text())
+PAPER_5 = json.loads((ROOT / "deploy" / "assemblies" / "paper-5.json").read_text())
+SUPERVISE_SLACK_S = 0.3  # the supervisor looks every 0.1 s (services.compose), its line comes through a pipe
 TOLERANT = {"watchdog_periods": 250}  # this machine stalls for 30-180 ms now and then: no spurious trips
 
 
@@ -187,3 +189,92 @@ def test_a_plant_restarting_faster_than_the_watchdog_is_resynced_by_it():
     # the next state of the new plant recovers: the commands answer its own seqs
     command = cycle.on_state(JointState(seq + 1, (seq + 1) * period, q, qd, "d", "waiting"), now + period)
     assert command is not None and command.seq == seq + 1 and "state_recovered" in cycle.diagnostics().flags
+
+
+def test_a_service_killed_at_any_moment_is_back_within_its_bound(tmp_path, monkeypatch):
+    """The controller, then the plant, killed with SIGKILL during the first deploy, while running and
+    during a redeploy: each restart comes within the backoff the compose file states (doubled per
+    restart within a minute) plus the time the machine's stalls took meanwhile (bench/stalls.py), each service is
+    ready (and answering) again within its stated ready timeout, the deploys complete, and the store
+    keeps every assembly and deployment."""
+    robot, keys = "moments", robot_keys("moments")
+    specs = {spec.name: spec for spec in stack_services(robot, "lockstep", 0, tmp_path / "x")}
+    assembly = tmp_path / "paper-2.json"
+    assembly.write_text(json.dumps({**PAPER_2, "settings": {**TOLERANT, "mc_samples": 200}, "plant": TOLERANT}))
+    bus, port = PrivateBus(), free_port()
+    api, db = f"http://127.0.0.1:{port}", tmp_path / "moments.sqlite3"
+    monkeypatch.setenv("MRRCTL_TOKEN_FILE", bus.env["MRRCTL_TOKEN_FILE"])  # the token `mrrctl up` makes
+    diags = Recorder(bus.session, keys.diagnostics, Diagnostics)
+    states = Recorder(bus.session, keys.state, JointState)
+    commands = Recorder(bus.session, keys.command, TorqueCommand)
+    probe = StallProbe(0)  # the launcher's supervisor runs under the normal scheduler
+    kills = []  # (service, killed at (monotonic, the probe's clock), index of the launcher's next line)
+
+    def kill_both(launcher) -> float:
+        """SIGKILL to the controller, then the plant: when (perf_counter, the recorders' clock)."""
+        since = time.perf_counter()
+        for service, module in (("controller", "services.controller"), ("plant", "services.plant_sim")):
+            pid = wait_for(lambda: launcher.service_pid(module), f"{module} running")
+            kills.append((service, time.monotonic(), len(launcher.lines)))
+            os.kill(pid, signal.SIGKILL)
+        return since
+
+    def back(launcher, since: float) -> None:
+        """Both killed services ready again, and answering: the new plant publishes from seq 1 again
+        (it does not advance without commands), and a command answers one of its first states."""
+        for service, _, mark in kills[-2:]:
+            launcher.wait_said(f"{service} is ready again", mark)
+        wait_for(lambda: [s for t, s in states.timed() if t > since and s.seq == 1], "the new plant's first state")
+        wait_for(lambda: [c for t, c in commands.timed() if t > since and c.seq <= 50], "the new plant answered")
+
+    try:
+        with launched(bus, robot, port, db, "--assembly", str(assembly)) as launcher:
+            # 1. during the first deploy: config_api answers, the POST is on its way
+            launcher.wait_said("deploying paper-2 through")
+            killed = kill_both(launcher)
+            launcher.wait_said("running; Ctrl-C stops everything")  # deployed and the motion started all the same
+            assert launcher.when("following the named trajectory 'paper'") is not None
+            first_id = httpx.get(f"{api}/deployment").json()["active"]["id"]
+            back(launcher, killed)
+
+            # 2. while running
+            wait_for(lambda: diags.last(lambda d: d.deployment_id == first_id and d.cycles > 300), "control running")
+            killed = kill_both(launcher)
+            back(launcher, killed)
+            wait_for(lambda: diags.last(lambda d: d.deployment_id == first_id and d.cycles > 300), "control again")
+
+            # 3. during a redeploy: the POST answered, the design on its way to the services
+            answer = httpx.post(f"{api}/assemblies", json={**PAPER_5, "settings": {**TOLERANT, "mc_samples": 200},
+                                                           "plant": TOLERANT}, headers=auth_headers(), timeout=60)
+            second_id = answer.raise_for_status().json()["deployment_id"]
+            killed = kill_both(launcher)
+            wait_for(lambda: httpx.get(f"{api}/deployments/{second_id}").json()["status"] == "active",
+                     "the redeploy active", timeout_s=90.0)
+            back(launcher, killed)
+            wait_for(lambda: diags.last(lambda d: d.deployment_id == second_id and d.cycles > 300), "paper-5 runs")
+
+            # nothing lost from the store
+            listed = httpx.get(f"{api}/deployments").json()
+            assert [(d["id"], d["status"]) for d in listed["deployments"]] == [(second_id, "active"),
+                                                                                (first_id, "superseded")]
+            assert not launcher.when("stopping the stack")
+            lines = launcher.lines
+        assert launcher.up.returncode == 0, "".join(lines)
+    finally:
+        for recorder in (diags, states, commands):
+            recorder.close()
+        probe.stop()
+        bus.close()
+
+    # each restart within its stated backoff plus the machine's stalls; ready within the stated timeout
+    restarts: dict[str, int] = {}
+    for service, killed_at, mark in kills:
+        spec = specs[service]
+        restarts[service] = restarts.get(service, 0) + 1
+        backoff = spec.restart_backoff_s * 2 ** (restarts[service] - 1)
+        assert launcher.when(f"{service} exited with code -9 (SIGKILL); restart {restarts[service]} within a "
+                             f"minute (limit {spec.restart_limit_per_minute}) in {backoff:g} s", mark), lines[mark:]
+        restarted = launcher.when(f"restarting {service}:", mark)
+        stall = probe.lost_within(killed_at, restarted)
+        assert restarted - killed_at <= backoff + stall + SUPERVISE_SLACK_S, (service, restarted - killed_at, stall)
+        assert launcher.when(f"{service} is ready again", mark) - restarted <= spec.ready.timeout_s

@@ -73,6 +73,11 @@ class Collector:
         self.sub.undeclare()
 
 
+def first(collector: Collector, predicate, timeout_s: float, start: int = 0):
+    """The first item of ``collector`` from index ``start`` on that satisfies ``predicate`` (waited for)."""
+    return wait_for(lambda: next((m for m in collector.items[start:] if predicate(m)), None), timeout_s=timeout_s)
+
+
 RECORDERS: list["Recorder"] = []  # every Recorder made (a test module may check their errors after each test)
 
 

@@ -1,7 +1,8 @@
-"""``mrrctl deploy FILE [--api URL]``: POST an assembly to the config_api and wait until the controller
-runs it (exit 0) or it fails (exit 1; 2 for an assembly the API rejects, naming the fault: e.g. a
-setting outside its range, shared/ranges.py). The deployment's warnings (shared/feasibility.py) are
-printed after it."""
+"""``mrrctl deploy FILE [--api URL] [--trajectory NAME]``: POST an assembly to the config_api and wait
+until the controller runs it (exit 0) or it fails (exit 1; 2 for an assembly the API rejects, naming
+the fault: e.g. a setting outside its range, shared/ranges.py). The deployment's warnings
+(shared/feasibility.py) are printed after it. With ``--trajectory``, the named trajectory then
+follows, reported only once the controller has started it (else its reason, and exit 1)."""
 from __future__ import annotations
 
 import argparse
@@ -15,6 +16,7 @@ from pathlib import Path
 import httpx
 
 from services.config_api.auth import auth_headers
+from services.config_api.schemas import MOTION_WAIT_S
 from shared.assembly import resolve_assembly
 from shared.errors import InputError
 
@@ -79,6 +81,18 @@ def deploy_and_wait(api: str, body: dict, timeout_s: float, requested_by: str,
             time.sleep(0.05)
 
 
+def start_motion(api: str, request: dict, requested_by: str) -> dict:
+    """POST /trajectory and wait until the controller has started the motion: the answer. DeployFailed
+    with the controller's reason if it refused it, another request took over, or it did not start."""
+    headers = {"X-Requested-By": requested_by, **auth_headers()}
+    with httpx.Client(base_url=api, timeout=MOTION_WAIT_S + 30.0, headers=headers) as client:
+        answer = client.post("/trajectory", json=request)
+    if answer.status_code in (409, 422, 504):
+        raise DeployFailed(f"the motion {request} did not start: {answer.json()['detail']['reason']}")
+    answer.raise_for_status()
+    return answer.json()
+
+
 def describe(record: dict) -> str:
     s = record["summary"]
     gains = s["gains"]
@@ -98,6 +112,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--settings", type=Path, metavar="JSON", help="control settings overrides (ControlSettings fields)")
     p.add_argument("--plant", type=Path, metavar="JSON", help="simulated-plant overrides (PlantSpec fields)")
     p.add_argument("--timeout", type=float, default=60.0, metavar="S", help="how long to wait for it (default 60)")
+    p.add_argument("--trajectory", metavar="NAME", help="then follow this named trajectory (e.g. paper)")
     p.add_argument("--json", action="store_true", help="print the deployment record as JSON")
 
 
@@ -108,14 +123,18 @@ def run(args: argparse.Namespace) -> int:
         body["settings"] = read_json(args.settings, "--settings")
     if args.plant is not None:
         body["plant"] = read_json(args.plant, "--plant")
+    requested_by = f"mrrctl deploy ({getpass.getuser()}@{socket.gethostname()})"
     try:
-        record = deploy_and_wait(args.api, body, args.timeout,
-                                 f"mrrctl deploy ({getpass.getuser()}@{socket.gethostname()})")
+        record = deploy_and_wait(args.api, body, args.timeout, requested_by)
+        print(json.dumps(record, indent=2) if args.json else describe(record))
+        if args.trajectory:
+            started = start_motion(args.api, {"kind": "named", "name": args.trajectory}, requested_by)
+            print(f"following the named trajectory {args.trajectory!r} (request {started['id']}, started by the "
+                  "controller)")
     except DeployFailed as e:
         print(f"mrrctl deploy: {e}")
         return 1
     except httpx.HTTPError as e:
         print(f"mrrctl deploy: cannot reach the config_api at {args.api}: {e}")
         return 1
-    print(json.dumps(record, indent=2) if args.json else describe(record))
     return 0

@@ -1,7 +1,9 @@
 """``mrrctl up [--lockstep] [--assembly FILE] [--robot NAME] [--port N] [--secure DIR]``: run the whole
-stack of deploy/compose.yaml (plant, controller, config_api) and deploy an assembly; Ctrl-C stops it all.
-A service that fails is restarted as the compose file says (each restart is reported); one failing
-beyond its restart limit stops the stack with exit code 1, naming it.
+stack of deploy/compose.yaml (plant, controller, config_api), deploy an assembly and start its named
+trajectory, each reported once the controller runs it (else its reason, and exit code 1); Ctrl-C stops
+it all. From the moment every service is ready (the first deploy included), a service that fails is
+restarted as the compose file says (each restart is reported); one failing beyond its restart limit
+stops the stack with exit code 1, naming it.
 
 With ``--secure DIR`` the bus is the TLS mesh of deploy/zenoh/secure/ (mutual authentication and the
 access-control policy): each service runs with its own identity, ``DIR/<service>.json5``, and the
@@ -17,9 +19,9 @@ from pathlib import Path
 
 import httpx
 
-from services.bus import CONFIG_ENV, close_session, open_session, stop_on_signals, wait_alive
+from services.bus import CONFIG_ENV, close_session, open_session, stop_on_signals
 from services.compose import ServiceSpec, Stack, StackError, load_compose
-from services.config_api.auth import TOKEN_ENV, auth_headers, ensure_token_file, load_tokens
+from services.config_api.auth import TOKEN_ENV, ensure_token_file, load_tokens
 from services.security.certs import IDENTITIES, make_demo_pki
 from services.view import DEFAULT_PORT as DEFAULT_VIEW_PORT
 from services.view import view_services
@@ -27,7 +29,7 @@ from shared.assembly import resolve_assembly
 from shared.errors import InputError
 from shared.keys import check_robot_name
 
-from .deploy import DeployFailed, deploy_and_wait, describe, read_json
+from .deploy import DeployFailed, deploy_and_wait, describe, read_json, start_motion
 
 COMPOSE_FILE = Path(__file__).resolve().parents[2] / "deploy" / "compose.yaml"
 DEFAULT_ASSEMBLY = "paper-5"
@@ -116,30 +118,44 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     stop_on_signals(stop)
     session = open_session(own_config)
-    stack = Stack(services, liveliness=lambda key: wait_alive(session, key, 0.0))
+    stack = Stack(services, session=session)
     for note in notes:
         stack.say(note)
+    supervisor, code = None, [0]
     try:
         stack.start(stop)
         if stop.is_set():
             return 0
+        # supervised from here on, while the first assembly is deployed too: a service that fails
+        # then is restarted as at any other time; one failing beyond its limit stops the deploy
+        supervisor = threading.Thread(target=lambda: (code.__setitem__(0, stack.supervise(stop)), stop.set()),
+                                      name="supervisor", daemon=True)
+        supervisor.start()
         if body is not None:
-            api = f"http://127.0.0.1:{args.port}"
-            stack.say(f"deploying {body.get('name')} through {api}")
-            stack.say(describe(deploy_and_wait(api, body, 60.0, "mrrctl up", cancel=stop)))
-            if args.trajectory != "none":
-                with httpx.Client(base_url=api, timeout=30.0, headers=auth_headers()) as client:
-                    client.post("/trajectory", json={"kind": "named", "name": args.trajectory}).raise_for_status()
-                stack.say(f"following the named trajectory {args.trajectory!r}")
+            deploy_first(stack, f"http://127.0.0.1:{args.port}", body, args.trajectory, stop)
         stack.say("running; Ctrl-C stops everything")
-        return stack.supervise(stop)
+        supervisor.join()
+        return code[0]
     except (StackError, DeployFailed, httpx.HTTPError) as e:
         if stop.is_set():
-            return 0
+            return code[0]
         stack.say(f"error: {e}")
         return 1
     finally:
+        stop.set()
+        if supervisor is not None:
+            supervisor.join()
         stack.stop()
         close_session(session)
         stack.say("stopped")
 
+
+def deploy_first(stack: Stack, api: str, body: dict, trajectory: str, stop: threading.Event) -> None:
+    """Deploy ``body`` through ``api`` and start the named ``trajectory`` ('none': hold), each said once
+    the controller runs it; DeployFailed with the reason otherwise."""
+    stack.say(f"deploying {body.get('name')} through {api}")
+    stack.say(describe(deploy_and_wait(api, body, 60.0, "mrrctl up", cancel=stop)))
+    if trajectory != "none":
+        started = start_motion(api, {"kind": "named", "name": trajectory}, "mrrctl up")
+        stack.say(f"following the named trajectory {trajectory!r} (request {started['id']}, started by the "
+                  "controller)")

@@ -147,16 +147,26 @@ def delete_uncertainty(library: LibraryName, deployer: Deployer = Depends(get_de
 
 
 @motion.post("/trajectory", status_code=status.HTTP_202_ACCEPTED, response_model=TrajectoryAccepted,
-             responses={**CHANGES, 409: {"model": ErrorAnswer, "description": "no active deployment"}},
+             responses={**CHANGES, 409: {"model": ErrorAnswer, "description": "no active deployment, or the "
+                                         "controller refused the motion or another request took over (its reason)"},
+                        504: {"model": ErrorAnswer, "description": "the controller did not start it within wait_s"}},
              dependencies=[Depends(requester)])
 def post_trajectory(body: TrajectoryIn, deployer: Deployer = Depends(get_deployer)):
-    """Check the request against the active model's limits and send it to the controller."""
+    """Check the request against the active model's limits, send it to the controller and answer once
+    the controller has started it (``wait_s``; 0: once sent)."""
     active = deployer.active()
     if active is None:
         return JSONResponse({"detail": {"where": "deployment", "reason": "no active deployment: POST /assemblies "
                                                                          "first"}}, status.HTTP_409_CONFLICT)
     msg = deployer.trajectory(body, active.model)
-    return TrajectoryAccepted(**asdict(msg), deployment_id=active.row.id)
+    outcome, reason = deployer.motion_outcome(msg.id, body.wait_s) if body.wait_s else ("sent", "")
+    if outcome in ("refused", "superseded"):
+        return JSONResponse({"detail": {"where": "controller", "reason": f"motion {outcome}: {reason}"}},
+                            status.HTTP_409_CONFLICT)
+    if outcome not in ("started", "sent"):
+        return JSONResponse({"detail": {"where": "controller", "reason": f"the motion did not start within "
+                                        f"{body.wait_s:g} s: {reason or outcome}"}}, status.HTTP_504_GATEWAY_TIMEOUT)
+    return TrajectoryAccepted(**asdict(msg), deployment_id=active.row.id, status=outcome)
 
 
 @service.get("/modules", response_model=list[LibraryInfo])

@@ -23,6 +23,7 @@ class BusLink:
         self.keys = robot_keys(robot)
         self.on_diagnostics: Callable[[Diagnostics], None] | None = None
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)  # notified on every diagnostics sample
         self._deployment: bytes | None = None  # the encoded DeploymentMsg late joiners get
         self._diagnostics: tuple[Diagnostics, float] | None = None  # (message, monotonic receipt time)
         self._alive: set[str] = set()
@@ -68,8 +69,9 @@ class BusLink:
         except InputError:
             self.rejected_diagnostics += 1
             return
-        with self._lock:
+        with self._arrived:
             self._diagnostics = (msg, time.monotonic())
+            self._arrived.notify_all()
         if self.on_diagnostics is not None:
             self.on_diagnostics(msg)
 
@@ -89,6 +91,18 @@ class BusLink:
         if latest is None:
             return None
         return asdict(latest[0]), time.monotonic() - latest[1]
+
+    def wait_diagnostics(self, answers: Callable[[Diagnostics], object], timeout_s: float) -> object:
+        """The first truthy ``answers(msg)`` of the diagnostics arriving (the latest one first) within
+        ``timeout_s``, else None."""
+        deadline = time.monotonic() + timeout_s
+        with self._arrived:
+            while True:
+                answer = answers(self._diagnostics[0]) if self._diagnostics is not None else None
+                remaining = deadline - time.monotonic()
+                if answer or remaining <= 0:
+                    return answer or None
+                self._arrived.wait(remaining)
 
     def alive(self) -> dict[str, bool]:
         with self._lock:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import re
+import secrets
 import threading
 from dataclasses import dataclass
 
@@ -26,7 +27,7 @@ from shared.errors import InputError
 from shared.feasibility import MAX_JOINTS, hold_check
 from shared.library import LIBRARIES_ROOT, with_uncertainty
 from shared.library_loader import load_library
-from shared.messages import DeploymentMsg, Diagnostics, TrajectoryRequest, flags_raised
+from shared.messages import DeploymentMsg, Diagnostics, TrajectoryRequest, flags_raised, motion_outcome
 from shared.model import RobotModel
 from shared.motion import move_to, named_trajectory, scenario_trajectories
 from shared.trajectory import rest_configuration
@@ -231,9 +232,22 @@ class Deployer:
             named_trajectory(request.name, model, self.start_position(model), self._named)
         elif request.kind == "move":
             self._check_move(request, model)
-        msg = TrajectoryRequest(request.kind, request.name, request.target, request.duration_s)
+        msg = TrajectoryRequest(request.kind, request.name, request.target, request.duration_s,
+                                id=secrets.token_hex(8))
         self.link.publish_trajectory(msg)
         return msg
+
+    def motion_outcome(self, request_id: str, timeout_s: float) -> tuple[str, str]:
+        """(status, reason) of the motion request ``request_id`` as the controller's diagnostics report
+        it: started, refused or superseded, as soon as one is; after ``timeout_s`` the last one seen
+        (waiting, or "" if the controller said nothing of it)."""
+        seen = ("", "the controller did not report it")
+
+        def settled(msg: Diagnostics):
+            nonlocal seen
+            seen = motion_outcome(msg, request_id) or seen
+            return seen if seen[0] not in ("", "waiting") else None
+        return self.link.wait_diagnostics(settled, timeout_s) or seen
 
     def _check_move(self, request: TrajectoryIn, model: RobotModel) -> None:
         if request.target is None:

@@ -9,6 +9,7 @@ from shared.ranges import TRAJECTORY_RANGES
 
 from .limits import MAX_BODY_BYTES
 
+MOTION_WAIT_S = 10.0  # POST /trajectory waits this long for the controller to start the motion, by default
 STRICT = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
 INT64 = 2 ** 63
 
@@ -149,6 +150,8 @@ class TrajectoryIn(BaseModel):
     target: list[Annotated[float, Field(**TRAJECTORY_RANGES["target"].schema())]] | None = Field(
         None, max_length=64, description="rad, one per joint")
     duration_s: float | None = Field(None, **TRAJECTORY_RANGES["duration_s"].schema())
+    wait_s: float = Field(MOTION_WAIT_S, ge=0, le=60, description="how long to wait for the controller to start "
+                          "the motion (0: answer once it is sent)")
 
 
 class TrajectoryAccepted(BaseModel):
@@ -157,6 +160,8 @@ class TrajectoryAccepted(BaseModel):
     target: list[float] | None
     duration_s: float | None
     deployment_id: str
+    id: str = Field(description="the request's id (Diagnostics.motions)")
+    status: Literal["started", "sent"] = Field(description="started: the controller runs it; sent: not waited for")
 
 
 RELATIVE = Field(None, ge=0, le=1, description="relative half-width of the box (0.05: +-5 %; at most 1, so that "
