@@ -31,7 +31,7 @@ from shared.simulation import load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV plant and control settings
 __all__ = ["COMPOSE", "ROOT", "Launcher", "PrivateBus", "anchored_session", "ServiceProcesses", "children", "free_port",
-           "gone", "launched", "mrrctl_up", "running_config_api", "SCENARIO", "scenario_deployment", "service_processes",
+           "gone", "launched", "mrrctl_up", "running_config_api", "SCENARIO", "scenario_deployment", "service_pid", "service_processes",
            "shipped_stack", "started_stack", "stop_and_check", "wait_gone"]
 
 
@@ -247,6 +247,18 @@ def children(pid: int) -> list[int]:
     return kids
 
 
+def service_pid(launcher_pid: int, module: str) -> int:
+    """The pid of the launcher's child running ``python -m <module>``, 0 if there is none."""
+    for pid in children(launcher_pid):
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                if module.encode() in f.read().split(b"\0"):
+                    return pid
+        except FileNotFoundError:
+            continue
+    return 0
+
+
 class Launcher:
     """A running ``mrrctl up --lockstep``: the process, its output lines and when each arrived (monotonic)."""
 
@@ -278,15 +290,7 @@ class Launcher:
         return t
 
     def service_pid(self, module: str) -> int:
-        """The pid of the launcher's child running ``python -m <module>``, 0 if there is none."""
-        for pid in children(self.up.pid):
-            try:
-                with open(f"/proc/{pid}/cmdline", "rb") as f:
-                    if module.encode() in f.read().split(b"\0"):
-                        return pid
-            except FileNotFoundError:
-                continue
-        return 0
+        return service_pid(self.up.pid, module)
 
     def close(self) -> list[int]:
         """SIGINT (the launcher stops what it runs), SIGKILL to it and its services if it does not end

@@ -2,11 +2,11 @@
 SQLite file) a service killed with SIGKILL is restarted; after the plant's restart the controller
 re-syncs to its new states, after the controller's the plant holds in its safe stop until ``mrrctl
 resume``, after config_api's the store has lost nothing; a service crashing in a loop stops the stack
-with exit code 1. And the re-sync itself, in the pure cycle: a plant that restarts faster than the
-controller's watchdog."""
+with exit code 1; the controller and the plant killed during the first deploy, while running and
+during a redeploy are back within their stated bounds. And the re-sync itself, in the pure cycle: a
+plant that restarts faster than the controller's watchdog."""
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
@@ -27,7 +27,7 @@ from shared.keys import robot_keys
 from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, flags_raised
 from shared.motion import scenario_trajectories
 from shared.trajectory import rest_configuration
-from stacks import ROOT, PrivateBus, children, free_port, launched, mrrctl_up
+from stacks import ROOT, PrivateBus, free_port, launched, mrrctl_up, service_pid
 from waiting import Recorder, wait_for
 
 PAPER_2 = json.loads((ROOT / "deploy" / "assemblies" / "paper-2.json").read_text())
@@ -36,37 +36,9 @@ SUPERVISE_SLACK_S = 0.3  # the supervisor looks every 0.1 s (services.compose), 
 TOLERANT = {"watchdog_periods": 250}  # this machine stalls for 30-180 ms now and then: no spurious trips
 
 
-def running(up: subprocess.Popen, module: str) -> int:
-    """The pid of the launcher's child running ``python -m <module>``, 0 if there is none."""
-    for pid in children(up.pid):
-        try:
-            with open(f"/proc/{pid}/cmdline", "rb") as f:
-                if module.encode() in f.read().split(b"\0"):
-                    return pid
-        except FileNotFoundError:
-            continue
-    return 0
-
-
 def kill(up: subprocess.Popen, module: str) -> None:
     """SIGKILL to the service running ``module`` (never to pid 0: that is our own process group)."""
-    os.kill(wait_for(lambda: running(up, module), f"{module} running"), signal.SIGKILL)
-
-
-@contextlib.contextmanager
-def launcher(bus: PrivateBus, robot: str, port: int, db, *options: str):
-    """``mrrctl_up``, stopped with SIGINT on a failure too: the launcher then stops the services it
-    restarted, whose pids mrrctl_up's own clean-up (those of the first start) does not know."""
-    with mrrctl_up(bus, robot, port, db, *options) as (up, lines, services):
-        try:
-            yield up, lines, services
-        finally:
-            if up.poll() is None:
-                up.send_signal(signal.SIGINT)
-                try:
-                    up.wait(30)
-                except subprocess.TimeoutExpired:
-                    pass
+    os.kill(wait_for(lambda: service_pid(up.pid, module), f"{module} running"), signal.SIGKILL)
 
 
 def said(lines: list[str], text: str, after: int = 0) -> bool:
@@ -80,7 +52,7 @@ def test_each_killed_service_is_restarted_and_the_cell_goes_on(tmp_path, monkeyp
     bus, port = PrivateBus(), free_port()
     api = f"http://127.0.0.1:{port}"
     try:
-        with launcher(bus, robot, port, tmp_path / "sup.sqlite3", "--assembly", str(assembly)) as (up, lines, _):
+        with mrrctl_up(bus, robot, port, tmp_path / "sup.sqlite3", "--assembly", str(assembly)) as (up, lines, _):
             diags = Recorder(bus.session, keys.diagnostics, Diagnostics)
             states = Recorder(bus.session, keys.state, JointState)
             commands = Recorder(bus.session, keys.command, TorqueCommand)
@@ -150,7 +122,7 @@ def test_a_service_crashing_in_a_loop_stops_the_stack_with_exit_code_1(tmp_path)
     path.write_text(yaml.safe_dump(compose))
     bus, port = PrivateBus(), free_port()
     try:
-        with launcher(bus, "loop", port, tmp_path / "loop.sqlite3", "--assembly", "none",
+        with mrrctl_up(bus, "loop", port, tmp_path / "loop.sqlite3", "--assembly", "none",
                        "--compose", str(path)) as (up, lines, _):
             for k in range(3):  # it crashes as soon as it is up, three times within a minute
                 if k:
