@@ -84,7 +84,8 @@ def test_tracks_the_paper_trajectory_and_publishes_on_the_usual_keys(system):
     states = {s.seq for s in system["states"].items if s.deployment_id == dep}
     commands = [c for c in system["commands"].items if c.deployment_id == dep]
     assert len(commands) > 500
-    seen = [c for c in commands if min(states) <= c.seq <= max(states)]
+    lowest, highest = min(states), max(states)
+    seen = [c for c in commands if lowest <= c.seq <= highest]
     assert len({c.seq for c in seen} - states) <= 0.05 * len(seen)
     assert all(b.seq > a.seq for a, b in zip(commands, commands[1:]))  # one command per state, in order
     for c in commands:
