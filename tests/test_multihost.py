@@ -26,7 +26,9 @@ from waiting import Recorder, wait_for
 
 # identifiable (`-m multihost` / `-m "not multihost"`); a Zenoh call blocked in native code never
 # returns to Python for a signal: end the run from a thread
-pytestmark = [pytest.mark.multihost, pytest.mark.timeout(120, method="thread")]
+# thread: a hang in native Zenoh code takes no signal; the limit is far above the test's own waits (a loaded
+# machine has taken over 120 s), since it ends the whole run
+pytestmark = [pytest.mark.multihost, pytest.mark.timeout(400, method="thread")]
 ROBOT = "cell"
 SCENARIO_JSON = json.loads((ROOT / "deploy" / "scenarios" / "paper-assemblies.json").read_text())
 
