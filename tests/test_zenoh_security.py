@@ -94,8 +94,8 @@ from services.security.certs import main as certs_main, render_config  # noqa: E
 from shared.errors import InputError  # noqa: E402
 from shared.keys import robot_keys  # noqa: E402
 
-# a Zenoh call blocked in native code never returns to Python for a signal: end the run from a thread
-# thread: a hang in native Zenoh code takes no signal; far above the tests' own waits, since it ends the whole run
+# a Zenoh call blocked in native code never returns to Python for a signal: end the run from a thread,
+# far above the tests' own waits (it ends the whole run)
 pytestmark = pytest.mark.timeout(300, method="thread")
 PROBE_TIMEOUT_MS = 1500  # a TLS handshake on loopback takes milliseconds; a refused one never succeeds
 
