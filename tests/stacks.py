@@ -23,7 +23,7 @@ import zenoh
 from services.bus import close_session, load_config
 from services.cli.up import COMPOSE_FILE as COMPOSE
 from services.cli.up import stack_services
-from services.compose import Stack, StackError, free_port
+from services.compose import Stack, StackError, free_port, set_realtime
 from shared.assembly import load_assembly
 from shared.messages import DeploymentMsg
 from shared.simulation import load_scenario
@@ -133,8 +133,15 @@ def started_stack(bus: PrivateBus, robot: str, db: Path, only: tuple[str, ...] |
     raise AssertionError(f"no free API port in {BIND_ATTEMPTS} attempts")
 
 
+# the scheduling the compose file gives each service (SCHED_FIFO priority, where permitted), by module
+SERVICE_RT_PRIORITY = {f"services.{'plant_sim' if spec.name == 'plant' else spec.name}": spec.rt_priority
+                       for spec in stack_services("rt", "lockstep", 0, "rt.sqlite3")}
+
+
 class ServiceProcesses:
-    """Service processes of one test; all of them are stopped (terminate, then kill) at teardown."""
+    """Service processes of one test, each under the scheduling the compose file gives it (as ``mrrctl
+    up`` runs it: a CPU-bound neighbour does not preempt a control loop); all of them are stopped
+    (terminate, then kill) at teardown."""
 
     def __init__(self, port: int, logs: Path):
         self.port, self.logs, self.procs, self.killed = port, logs, {}, set()
@@ -146,6 +153,8 @@ class ServiceProcesses:
         proc = subprocess.Popen([sys.executable, "-m", module, *args], cwd=ROOT, env=self.env,
                                 stdout=log, stderr=subprocess.STDOUT)
         log.close()
+        if SERVICE_RT_PRIORITY.get(module):  # still one thread: those it starts inherit the policy
+            set_realtime(proc.pid, SERVICE_RT_PRIORITY[module])
         self.procs.setdefault(name, []).append(proc)
         return proc
 

@@ -20,7 +20,7 @@ from shared.assembly import load_assembly
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode, flags_raised
 from shared.model import build_model
-from stacks import ROOT, STALL_TOLERANT, anchored_session, scenario_deployment, service_processes
+from stacks import ROOT, SERVICE_RT_PRIORITY, STALL_TOLERANT, anchored_session, scenario_deployment, service_processes
 from waiting import Collector, Recorder, wait_for, wait_http
 
 RATE_HZ = 500.0  # the paper's rate (and the default)
@@ -48,8 +48,8 @@ def stack(tmp_path):
 
 @pytest.fixture
 def probe():
-    """The machine's stalls while the test runs (normal scheduler, as the services here)."""
-    p = StallProbe(0, PROBE_THRESHOLD_S)
+    """The machine's stalls while the test runs (above the services' scheduling, as the stall probe runs)."""
+    p = StallProbe(SERVICE_RT_PRIORITY["services.controller"], PROBE_THRESHOLD_S)
     try:
         yield p
     finally:
