@@ -15,7 +15,7 @@ state (integral of e, tuner buffers, kappa_C, last valid q, Pinocchio data) live
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import NamedTuple
 
 import numpy as np
@@ -25,9 +25,10 @@ from .bounds import BOUND_METHODS, make_bound
 from .dynamics import mass_matrix, pinocchio_model
 from .errors import InputError
 from .gains import Gains, automatic_gains, sample_configurations
+from .guarantee import UltimateBound, sampled_check
 from .library import FRICTION_MODELS, ViscousCoulomb
 from .model import RobotModel
-from .ranges import CONTROL_RANGES, Range
+from .ranges import CONTROL_RANGES
 from .tuner import TUNER_PSD, KappaTuner, check_band
 from .validation import check_keys
 
@@ -88,6 +89,13 @@ class ControlSettings:
     tuner_psd: str = "paper"  # "paper" (one batch, eq. 29) | "welch" (the last batches, overlapping segments)
     # accept a design whose kappa floor can exceed kappa_max (the fastest pole leaves the sampling rule)
     allow_kappa_over_cap: bool = False
+    sigma_q: float = 4e-4  # rad, position-measurement noise sigma (rho's noise term and the bound's)
+    # rho (robust) encloses the measurement noise entering through y, M0 (K_D n_de + K_P n_e), for noise
+    # within velocity_noise_sigmas sigma; the ultimate bound then covers the robust term's own noise
+    rho_noise: bool = True
+    # accept a design whose sampled loop (zero-order hold, command delay 0 or 1 period) is not stable
+    # with the margin over the robust gain's range (shared.guarantee.sampled_check)
+    allow_sampled_instability: bool = False
 
     def __post_init__(self):
         w = "control"
@@ -143,13 +151,15 @@ class ControlSettings:
 
 
 def _check_guarantee_settings(s: ControlSettings, w: str) -> None:
-    """The checks of velocity_noise_sigmas, tuner_psd and allow_kappa_over_cap."""
-    object.__setattr__(s, "velocity_noise_sigmas", Range(0, 10).check(s.velocity_noise_sigmas,
-                                                                      f"{w}.velocity_noise_sigmas"))
+    """The checks of velocity_noise_sigmas, sigma_q, tuner_psd and the flags."""
+    object.__setattr__(s, "velocity_noise_sigmas", CONTROL_RANGES["velocity_noise_sigmas"].check(
+        s.velocity_noise_sigmas, f"{w}.velocity_noise_sigmas"))
+    object.__setattr__(s, "sigma_q", CONTROL_RANGES["sigma_q"].check(s.sigma_q, f"{w}.sigma_q"))
     if not isinstance(s.tuner_psd, str) or s.tuner_psd not in TUNER_PSD:
         raise InputError(f"{w}.tuner_psd", f"must be one of {list(TUNER_PSD)}, got {s.tuner_psd!r}")
-    if not isinstance(s.allow_kappa_over_cap, bool):
-        raise InputError(f"{w}.allow_kappa_over_cap", f"must be true or false, got {s.allow_kappa_over_cap!r}")
+    for name in ("allow_kappa_over_cap", "rho_noise", "allow_sampled_instability"):
+        if not isinstance(getattr(s, name), bool):
+            raise InputError(f"{w}.{name}", f"must be true or false, got {getattr(s, name)!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -178,9 +188,9 @@ class Deployment:
     bound: object | None  # shared.bounds bound (None for id_pid, which needs none)
     classical: ClassicalConstants | None  # only for the classical controller
     warnings: tuple[str, ...] = ()  # what the design accepted against the sampling rule (allow_kappa_over_cap)
-    # C of eq. 22: ||xi|| ultimately <= C / kappa_P, kappa_P = (kappa_eff - 1) / ||rho|| (phi_P = 1) (robust only)
-    xi_bound_factor: float = 0.0
-    xi_bound: float = 0.0  # eq. 22 per deployment: C, kappa_P >= 1 whenever kappa_eff >= 1 + ||rho|| (eq. 27)
+    ultimate: UltimateBound | None = None  # the ultimate bound on ||xi|| (robust only, shared.guarantee)
+    xi_bound: float = 0.0  # that bound at the largest ||rho|| of the floor check, the worst kappa of its range
+    guarantee: dict = field(default_factory=dict)  # the design's verdicts (robust: _guarantee), JSON values
 
 
 class Diagnostics(NamedTuple):
@@ -191,13 +201,17 @@ class Diagnostics(NamedTuple):
     error_norm: float  # ||q_d - q||
     bound_method: str
     flags: tuple[str, ...]  # "nonfinite_input", "saturated", "rate_limited", "kappa_floor", "tuner_paused"
-    xi_bound: float = 0.0  # eq. 22 at this cycle: C ||rho|| / (kappa_eff - 1) (robust; 0 for the baselines)
+    # the ultimate bound on ||xi|| at this cycle's ||rho|| and kappa_eff (robust; 0 for the baselines); NaN with
+    # the flag "xi_bound_void" where its premise failed (the command was saturated or rate-limited)
+    xi_bound: float = 0.0
 
 
 class StepResult(NamedTuple):
     tau: np.ndarray  # (n,) commanded torque, finite, within the torque limits and the torque rate
     tau_robust: np.ndarray  # (n,) the robust torque applied: u_r less what saturation and the rate limit cut
     diagnostics: Diagnostics
+    # (n,) the robust torque commanded, kappa_eff z before saturation and the rate limit (what the tuner gets)
+    tau_robust_commanded: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -221,20 +235,66 @@ def make_deployment(model: RobotModel, settings: ControlSettings | None = None, 
                             integral=settings.integral, q_weight=settings.q_weight, q_scale=settings.q_scale,
                             integral_limit=settings.integral_limit)
     friction = NominalFriction.of(model, settings.friction_smoothing)
+    robust = settings.controller == "robust"
     bound = None if settings.controller == "id_pid" else make_bound(
-        model, method=settings.bound_method, disturbance=disturbance,
+        model, method=settings.bound_method, disturbance=disturbance + (noise_torque(gains, settings) if robust else 0.0),
         velocity_noise=settings.velocity_noise_sigmas * settings.sigma_qd)
-    warnings, xi_factor, xi_bound = [], 0.0, 0.0
-    if settings.controller == "robust":
-        _floor_check(model, settings, gains, bound, friction, warnings)
-        xi_factor = gains.ultimate_bound_factor(settings.eta)
-        xi_bound = xi_factor  # eq. 22 at kappa_P = 1, the least that eq. 27 lets kappa_P be
+    warnings, ultimate, guarantee = [], None, {}
+    if robust:
+        rho_max = _floor_check(model, settings, gains, bound, friction, warnings)
+        ultimate, guarantee = _guarantee(model, settings, gains, rho_max, warnings)
     if settings.controller != "classical":
         classical = None
     elif classical is None:
         classical = classical_constants(model, gains, settings, bound, friction)
     return Deployment(str(deployment_id), model, settings, gains, disturbance, friction, bound, classical,
-                      tuple(warnings), xi_factor, xi_bound)
+                      tuple(warnings), ultimate, guarantee.get("xi_bound", 0.0), guarantee)
+
+
+def noise_torque(gains: Gains, settings: ControlSettings) -> np.ndarray:
+    """(n,) what measurement noise within velocity_noise_sigmas sigma adds to the mismatch through y:
+    |M0 (K_D n_de + K_P n_e)|_i <= eta max_q sum_j |M0_ij(q)| (K_D k sigma_qd + K_P k sigma_q) (0 with
+    rho_noise off). The integral of e is the controller's own state: its noise enters the bound, not rho."""
+    # eqs. 7, 10: y from measured e, de; eta on the Monte Carlo maximum as in eq. 24
+    if not settings.rho_noise:
+        return np.zeros(gains.kp.size)
+    k = settings.velocity_noise_sigmas
+    acceleration = gains.kd[0] * k * settings.sigma_qd + gains.kp[0] * k * settings.sigma_q
+    return settings.eta * gains.inertia_row_sum * acceleration
+
+
+def _guarantee(model: RobotModel, settings: ControlSettings, gains: Gains, rho_max: float,
+               warnings: list) -> tuple[UltimateBound, dict]:
+    """The ultimate bound and the design's verdicts on the loop that runs (docs/guarantee.md): M(q, Delta)
+    positive definite at the box's vertices (``vertex_inertia_min``), the sampled loop stable for every
+    kappa in [1, max(kappa_max, 1 + max ||rho||)] (refused, or with ``allow_sampled_instability`` warned),
+    the bound per deployment (at max ||rho||, the worst kappa of that range), its noise floor and the
+    kappa minimising it."""
+    # eqs. 20-22 replaced by a valid ultimate bound; end of III.C on the sampled, delayed loop
+    lambda_box = vertex_inertia_min(model, settings)
+    lambda_m = min(gains.lambda_min_min / settings.eta, lambda_box)
+    k = settings.velocity_noise_sigmas if settings.rho_noise else 0.0
+    ultimate = UltimateBound(gains, lambda_m, k * settings.sigma_q, k * settings.sigma_qd)
+    floor = 1.0 + rho_max
+    kappa_hi = max(gains.kappa_max, floor)
+    check = sampled_check(gains, settings.rate_hz, 1.0, kappa_hi)
+    if not check.stable:
+        radius = ", ".join(f"{r:.6g} at delay {d}" for d, r in check.radius.items())
+        reason = (f"the sampled loop at rate_hz {settings.rate_hz:g} (zero-order hold, the command 0 or 1 period late) "
+                  f"over kappa in [1, {kappa_hi:.4g}] (mu = {gains.coupling:.4g}) has spectral radius up to {radius} "
+                  f"and gain margin {check.gain_margin:.3g} (needs < 1 and >= {check.to_dict()['required_gain_margin']:g})")
+        if not settings.allow_sampled_instability:
+            raise InputError("control.allow_sampled_instability", reason + " (allow_sampled_instability: true accepts it)")
+        warnings.append(reason)
+    best = min(max(ultimate.best_kappa(rho_max), floor), max(gains.kappa_max, floor))
+    return ultimate, {
+        "mu": gains.coupling, "kappa_max": gains.kappa_max, "kappa_max_decoupled": gains.kappa_max_decoupled,
+        "rho_max": rho_max, "kappa_floor_max": floor, "sampled": check.to_dict(),
+        "lambda_m": lambda_m, "lambda_min_box_vertices": lambda_box,
+        "xi_bound": max(ultimate(rho_max, floor), ultimate(rho_max, kappa_hi)),
+        "xi_bound_noise_floor": ultimate(0.0, kappa_hi), "kappa_best": best, "xi_bound_at_kappa_best": ultimate(rho_max, best),
+        "noise_sigmas": k, "rho_noise_nm": noise_torque(gains, settings).tolist(),
+        "paper_formula_eq22": gains.paper_bound_factor(settings.eta)}
 
 
 def _floor_check(model: RobotModel, settings: ControlSettings, gains: Gains, bound, friction, warnings: list) -> float:
@@ -283,6 +343,32 @@ def _box_vertex(model: RobotModel, rng: np.random.Generator):
     return pick(model.inertial), pick(model.armature)
 
 
+def vertex_mass_matrices(model: RobotModel, qs: np.ndarray, rng: np.random.Generator) -> list:
+    """[(M(q, Delta_v) at every q of ``qs``, its least eigenvalue)] at CLASSICAL_PARAMETER_DRAWS random
+    vertices Delta_v of the inertial/armature box; InputError if one is not positive definite."""
+    # Sec. II.B: M(q, Delta) > 0 over [Delta], checked at vertices
+    out = []
+    for _ in range(CLASSICAL_PARAMETER_DRAWS):
+        inertial, armature = _box_vertex(model, rng)
+        pm = pinocchio_model(model, inertial, armature)
+        data = pm.createData()
+        true = np.array([mass_matrix(pm, data, q) for q in qs])
+        lam_min = float(np.linalg.eigvalsh(true)[:, 0].min())
+        if lam_min <= 0:
+            raise InputError(f"model {model.name!r} inertial box", "a vertex of the box gives an inertia matrix "
+                                                                   "that is not positive definite")
+        out.append((true, lam_min))
+    return out
+
+
+def vertex_inertia_min(model: RobotModel, settings: ControlSettings) -> float:
+    """The least eigenvalue of M(q, Delta) over CLASSICAL_CONFIGURATIONS configurations x the box vertices of
+    ``vertex_mass_matrices`` (the classical constants' states); InputError if one is not positive definite."""
+    rng = np.random.default_rng(settings.seed)
+    qs = sample_configurations(model, CLASSICAL_CONFIGURATIONS, settings.seed + 1)
+    return min(lam for _, lam in vertex_mass_matrices(model, qs, rng))
+
+
 def classical_constants(model: RobotModel, gains: Gains, settings: ControlSettings, bound,
                         friction: "NominalFriction") -> ClassicalConstants:
     """The classical controller's constants, estimated conservatively at deployment.
@@ -304,15 +390,7 @@ def classical_constants(model: RobotModel, gains: Gains, settings: ControlSettin
     data0 = pm0.createData()
     nominal = np.array([mass_matrix(pm0, data0, q) for q in qs])
     alpha = inverse_max = 0.0
-    for _ in range(CLASSICAL_PARAMETER_DRAWS):
-        inertial, armature = _box_vertex(model, rng)
-        pm = pinocchio_model(model, inertial, armature)
-        data = pm.createData()
-        true = np.array([mass_matrix(pm, data, q) for q in qs])
-        lam_min = np.linalg.eigvalsh(true)[:, 0].min()
-        if lam_min <= 0:
-            raise InputError(f"model {model.name!r} inertial box", "a vertex of the box gives an inertia matrix "
-                                                                   "that is not positive definite")
+    for true, lam_min in vertex_mass_matrices(model, qs, rng):
         mismatch = np.eye(n) - np.linalg.solve(true, nominal)
         alpha = max(alpha, float(np.linalg.norm(mismatch, ord=2, axis=(1, 2)).max()))
         inverse_max = max(inverse_max, 1.0 / lam_min)
@@ -401,8 +479,8 @@ class NominalFriction:
 class Controller:
     """The inverse-dynamics PID law (eqs. 6, 7) with anti-windup, saturation, the torque-rate limit
     (each command within ``limits.torque_rate`` x period of the previous one) and a safe fallback.
-    Subclasses add their robust term through ``_robust``; the tuner sees the robust torque that is
-    actually applied. Per-cycle arrays are preallocated, and the cycle's linear algebra is two small
+    Subclasses add their robust term through ``_robust``; the tuner sees the robust torque commanded,
+    kappa_eff z before saturation and the rate limit (eq. 29), the diagnostics the one applied. Per-cycle arrays are preallocated, and the cycle's linear algebra is two small
     matrix products over one workspace (a handful of numpy calls: their overhead is the cost at n = 7)."""
 
     robust_term = False  # whether _robust adds a term (the cuts of saturation and rate are taken off it)
@@ -529,19 +607,22 @@ class Controller:
         tau, cut, flags = self._command(wanted, flags)
         if tau is None:  # not finite
             return self._safe()
+        commanded = u_r
         if not cut:
             self._integral[:] = ie
         else:  # joints whose command was cut: no integration there (anti-windup)
             if self.robust_term:  # what saturation and the rate limit cut is not applied
                 u_r = np.subtract(tau, tau0)
             np.putmask(self._integral, np.equal(tau, wanted, out=self._keep), ie)
+            if xi_bound > 0.0:  # the bound's premise (u_r = kappa_eff z applied) failed on this cycle
+                xi_bound, flags = math.nan, flags + ("xi_bound_void",)
         self._valid = values
-        psd, flags = self._after(u_r, rho_norm, values, flags)
+        psd, flags = self._after(commanded, rho_norm, values, flags)
         # tau and u_r are new arrays every cycle (a caller may keep them); the NamedTuples are built
         # without their Python-level __new__ (the same tuples)
         return _new(StepResult, (tau, u_r, _new(Diagnostics, (
             kappa_c, kappa_eff, rho_norm, psd, math.dist(values[self._q_d_at], values[self._q_at]), self._bound_method,
-            flags, xi_bound))))
+            flags, xi_bound)), commanded))
 
     def _nominal(self, q, qd, y):
         """(M0(q) y + c0 + g0 + f0(qd), rho or None): Pinocchio's RNEA and the smoothed friction."""
@@ -608,7 +689,7 @@ class RobustController(Controller):
         self._bound = deployment.bound
         self._q_diag = g.q_diag
         self._gain, self._gain_kappa = np.empty(self.n), math.nan  # kappa_eff m_i, and the kappa_eff it is for
-        self._xi_factor = deployment.xi_bound_factor
+        self._ultimate = deployment.ultimate
         # 1 + ||rho|| rounded up: the n-term dot product and the square root (eq. 27 to the last bit)
         self._floor_scale = 1.0 + (self.n + 4) * np.finfo(float).eps
         coulomb = deployment.friction.coulomb.any()
@@ -644,8 +725,8 @@ class RobustController(Controller):
             np.multiply(self._q_diag, kappa_eff, out=self._gain)
             self._gain_kappa = kappa_eff
         u_r = np.multiply(self._z_unit, self._gain)
-        # eq. 22 at this cycle: C / kappa_P with kappa_eff = kappa_P ||rho|| + phi_P, phi_P = 1 (eq. 19)
-        xi_bound = self._xi_factor * rho_norm / (kappa_eff - 1.0) if rho_norm > 0.0 else 0.0
+        # the ultimate bound at this cycle's ||rho|| and kappa_eff (docs/guarantee.md)
+        xi_bound = self._ultimate(rho_norm, kappa_eff)
         return u_r, kappa_c, kappa_eff, rho_norm, xi_bound, flags
 
     def _after(self, u_r, rho_norm, values, flags):

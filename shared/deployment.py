@@ -29,8 +29,10 @@ from .messages import DeploymentMsg
 from .model import RobotModel, build_model, model_for
 from .plant_spec import PlantSpec
 
-DESIGN_VERSION = 2  # 2: constant Q weights q_diag, lambda_min_min, omega_requested; design warnings
-_GAIN_ARRAYS = ("kp", "ki", "kd", "p_unit", "integral_limit", "q_diag")
+# 2: constant Q weights q_diag, lambda_min_min, omega_requested; design warnings
+# 3: the coupled gain cap (coupling, coupling_min, kappa_max_decoupled), inertia_row_sum; the guarantee
+DESIGN_VERSION = 3
+_GAIN_ARRAYS = ("kp", "ki", "kd", "p_unit", "integral_limit", "q_diag", "inertia_row_sum")
 RECENT = 16  # models and designs each process keeps for a deployment of the same inputs
 
 
@@ -178,7 +180,8 @@ def design_of(deployment: Deployment, digest: str) -> dict:
     c = deployment.classical
     classical = None if c is None else {f.name: float(getattr(c, f.name)) for f in fields(ClassicalConstants)}
     return {"version": DESIGN_VERSION, "digest": digest, "gains": gains, "classical": classical,
-            "warnings": list(deployment.warnings), "xi_bound": deployment.xi_bound}
+            "warnings": list(deployment.warnings), "xi_bound": deployment.xi_bound,
+            "guarantee": copy.deepcopy(deployment.guarantee)}
 
 
 def _gains_from(d: dict, where: str) -> Gains:
@@ -204,7 +207,8 @@ def build_deployment(spec: DeploymentSpec) -> Deployment:
                                             "settings, uncertainty or the library's files differ)")
     gains = _gains_from(d.get("gains") or {}, where)
     n = spec.model.dof
-    if any(getattr(gains, name).shape != (n,) for name in ("kp", "ki", "kd", "integral_limit", "q_diag")):
+    if any(getattr(gains, name).shape != (n,) for name in ("kp", "ki", "kd", "integral_limit", "q_diag",
+                                                                 "inertia_row_sum")):
         raise InputError(f"{where}.gains", f"needs {n} values per joint gain")
     classical = None
     if spec.settings.controller == "classical":

@@ -41,14 +41,21 @@ class Gains:
     q_diag: np.ndarray  # (n,) constant weights m_i of Q (and P): min over the Monte Carlo of M0_ii(q), floored
     lambda_min_min: float  # min over the Monte Carlo of lambda_min(M0(q)), armature included
     omega_requested: float  # rad/s, the pole eq. 24 asks for (above omega_max: capped, kappa_max = 0)
+    # eta max over the Monte Carlo of lambda_max(diag(m)^1/2 M0(q)^-1 diag(m)^1/2): the robust term's loop
+    # gain kappa M0^-1 diag(m) is at most kappa mu in every mode (coupled_gain)
+    coupling: float = 1.0
+    coupling_min: float = 1.0  # min over the Monte Carlo of lambda_min(diag(m)^1/2 M0(q)^-1 diag(m)^1/2)
+    kappa_max_decoupled: float = 0.0  # III.C's per-joint cap (robust_gain_cap), reported beside kappa_max
+    inertia_row_sum: np.ndarray | None = None  # (n,) max over the Monte Carlo of sum_j |M0_ij(q)|
 
     @property
     def integral(self) -> bool:
         return self.p_unit.shape[0] == 3
 
-    def ultimate_bound_factor(self, eta: float) -> float:
-        """C with ||xi|| ultimately <= C / kappa_P: eq. 22 for P = blockdiag(m_i P_unit), lambda_M =
-        eta lambda_M,max and lambda_m = lambda_min_min / eta (kappa_P ||rho|| + phi_P = kappa_eff, eq. 19)."""
+    def paper_bound_factor(self, eta: float) -> float:
+        """C of the paper's formula, eq. 22 (||xi|| <= C / kappa_P), for P = blockdiag(m_i P_unit), lambda_M =
+        eta lambda_M,max and lambda_m = lambda_min_min / eta. Not a bound: its step ||xi|| <= ||z|| /
+        sigma_min(B^T P) fails on the null space of B^T P (docs/guarantee.md); ``ultimate_bound`` is one."""
         # eq. 22: lambda_M / (kappa_P lambda_m sigma_min(B^T P)) sqrt(lambda_max(P) / lambda_min(P))
         eig = np.linalg.eigvalsh(self.p_unit)
         m = self.q_diag
@@ -154,6 +161,24 @@ def robust_gain_cap(p_unit: np.ndarray, kp: float, ki: float, kd: float, omega_m
     return numerator / denominator
 
 
+def coupled_gain(masses: np.ndarray, q_diag: np.ndarray, eta: float) -> tuple[float, float]:
+    """(mu, lambda_lo): mu = eta max over the Monte Carlo of lambda_max(diag(m)^1/2 M0(q)^-1 diag(m)^1/2),
+    lambda_lo the least eigenvalue of those matrices (without eta).
+
+    With M ~ M0(q) the robust term adds kappa M0^-1 diag(m) P_unit[-1] to the error dynamics; M0^-1 diag(m)
+    is similar to the symmetric S = diag(m)^1/2 M0^-1 diag(m)^1/2, so in S's eigenvectors the loop splits
+    into per-mode loops char(s) + kappa lambda_k zpoly(s) = 0: the decoupled loop of robust_gain_cap with
+    kappa lambda_k for kappa. eta covers the true M's distance from M0 as in eq. 24."""
+    # end of III.C: the sampling cap on the coupled loop (the modes of M0^-1 diag(m))
+    root = np.sqrt(q_diag)
+    try:
+        inverse = np.linalg.inv(masses)
+    except np.linalg.LinAlgError:  # M0 singular somewhere (a massless link without armature): no room at all
+        return math.inf, 0.0
+    eig = np.linalg.eigvalsh(root[None, :, None] * inverse * root[None, None, :])
+    return float(eta * eig[:, -1].max()), float(eig[:, 0].min())
+
+
 def noise_matched_scale(p_unit: np.ndarray, m0_diag_max: float, sigma_qd: float, kappa_init: float,
                         sigma_u_min: float) -> float:
     """The overall scale of Q that the paper leaves free (P scales with it, and kappa_C inversely).
@@ -178,7 +203,8 @@ def automatic_gains(model: RobotModel, *, rate_hz: float, sigma_u_min: float, si
     Q is constant per deployment, as eqs. 17-22 assume: Q_i = m_i Q_unit with m_i = min over the Monte
     Carlo of M0_ii(q) (floored at INERTIA_FLOOR lambda_M,max), so P = blockdiag(m_i P_unit). The
     minimum (not the maximum) keeps the sampling rule: on joint i the robust term adds kappa m_i /
-    M0_ii(q) <= kappa times P_unit's row to the decoupled loop, so kappa_max holds at every sampled q."""
+    M0_ii(q) <= kappa times P_unit's row to the decoupled loop. kappa_max is that loop's cap divided by the
+    coupling mu (``coupled_gain``): the coupled loop's fastest pole stays within omega_max at every sampled q."""
     # eq. 24: K_D = sigma_u,max / (sigma_e' * eta * lambda_M,max) * I, then coincident poles
     masses = mass_matrix_samples(model, samples, seed)
     eigenvalues = np.linalg.eigvalsh(masses)
@@ -193,7 +219,9 @@ def automatic_gains(model: RobotModel, *, rate_hz: float, sigma_u_min: float, si
     scale = q_scale if q_scale is not None else noise_matched_scale(
         p_unit, float(m0_min.max()), sigma_qd, kappa_init, sigma_u_min)
     p_unit = scale * p_unit  # eq. 16 is linear: Q -> s Q gives P -> s P
-    kappa_max = robust_gain_cap(p_unit, kp, ki, kd, omega_max)
+    kappa_decoupled = robust_gain_cap(p_unit, kp, ki, kd, omega_max)
+    mu, mu_min = coupled_gain(masses, m0_min, eta)
+    kappa_max = kappa_decoupled / mu  # every mode's loop gain kappa lambda_k <= kappa mu within the decoupled cap
     n = model.dof
     if integral_limit is not None:
         limit = np.full(n, float(integral_limit))
@@ -206,4 +234,5 @@ def automatic_gains(model: RobotModel, *, rate_hz: float, sigma_u_min: float, si
                  lambda_m_max=lambda_m_max, kappa_init=min(float(kappa_init), kappa_max), kappa_max=kappa_max,
                  p_unit=p_unit, mc_curve=curve, integral_limit=limit, q_diag=m0_min,
                  lambda_min_min=float(eigenvalues[:, 0].min()),
-                 omega_requested=kd_target / (3 if integral else 2))
+                 omega_requested=kd_target / (3 if integral else 2), coupling=mu, coupling_min=mu_min,
+                 kappa_max_decoupled=kappa_decoupled, inertia_row_sum=np.abs(masses).sum(axis=2).max(axis=0))

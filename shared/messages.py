@@ -91,7 +91,9 @@ class Diagnostics:
     q: list[float]  # measured, last cycle ([] while idle)
     q_d: list[float]  # desired, last cycle
     rate_limited: int = 0  # cycles whose command the torque-rate limit changed (optional on the wire)
-    xi_bound: float = 0.0  # eq. 22 at the last cycle: the ultimate bound on ||xi|| (optional on the wire)
+    # the ultimate bound on ||xi|| at the last cycle (docs/guarantee.md); NaN where its premise failed there,
+    # sent by leaving the field out (optional on the wire: a v1 reader takes 0.0, this one NaN)
+    xi_bound: float = 0.0
     # how often each flag was raised since the controller started (optional on the wire: {}); ``flags`` lists
     # those raised since its previous sample, so a lost sample loses them there but not here (``flags_raised``)
     flag_counts: dict[str, int] = field(default_factory=dict)
@@ -359,7 +361,7 @@ _SPECS = {
         ("rho_norm", _float), ("psd_max", _optional(_float)), ("error_norm", _float), ("loop_us_p50", _float),
         ("loop_us_p99", _float), ("missed_deadlines", _count), ("cycles", _count), ("dropped", _counts),
         ("flags", _strings), ("dof", _joint_count), ("q", _joint_values), ("q_d", _joint_values),
-        ("rate_limited", _defaulted(_count, 0)), ("xi_bound", _defaulted(_float, 0.0)),
+        ("rate_limited", _defaulted(_count, 0)), ("xi_bound", _defaulted(_float, math.nan)),
         ("flag_counts", _defaulted(_counts, dict))), ("q", "q_d"),
         check=_check_diagnostics),
     ResumeRequest: _Spec("resume_request", (("reason", _defaulted(_str, "")),), ()),
@@ -392,12 +394,21 @@ def _plain(value):
     raise TypeError(f"cannot encode {type(value).__name__}")
 
 
+def _absent_is_void(check) -> bool:
+    """Whether an absent field reads as NaN (a void number: Diagnostics.xi_bound)."""
+    default = getattr(check, "default", None)
+    return type(default) is float and default != default
+
+
 def encode(msg) -> bytes:
     """The msgpack bytes of a message dataclass."""
     spec = _spec(type(msg))
     data = {"v": VERSION, "type": spec.type}
-    for name, _ in spec.fields:
-        data[name] = getattr(msg, name)
+    for name, check in spec.fields:
+        value = getattr(msg, name)
+        if type(value) is float and value != value and _absent_is_void(check):
+            continue  # void (NaN): left out, the reader's default
+        data[name] = value
     payload = msgpack.packb(data, default=_plain, use_bin_type=True)
     if len(payload) > spec.max_bytes:
         raise InputError(f"message {spec.type}", f"encoded size {len(payload)} bytes exceeds the "

@@ -78,6 +78,7 @@ CONTROL_RANGES = {
     "classical_boundary_layer": Range(0, 1e3, open_low=True),
     "watchdog_periods": WATCHDOG_PERIODS,
     "velocity_noise_sigmas": Range(0, 10),
+    "sigma_q": Range(0, 0.1, "rad"),
 }
 
 # PlantSpec (shared/plant_spec.py); model_error: per parameter class (relative), disturbance_nm:

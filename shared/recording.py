@@ -57,7 +57,8 @@ SCHEMAS = {
         "error_norm": _NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
         "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT},
         "flags": {"type": "array", "items": _STRING}, "dof": {"type": "integer", "minimum": 1},
-        "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT, "xi_bound": _NUMBER,
+        "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT,
+        "xi_bound": {"type": ["number", "null"], "description": "null: void on the last cycle (its premise failed)"},
         "flag_counts": {"type": "object", "additionalProperties": _COUNT}}),
 }
 _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnostics"}
@@ -65,9 +66,11 @@ _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnost
 
 def message_json(msg) -> bytes:
     """A bus message as a compact JSON object (arrays as lists); InputError if a number is not finite."""
-    obj = {}
+    obj, properties = {}, SCHEMAS[type(msg)]["properties"]
     for f in fields(msg):
         value = getattr(msg, f.name)
+        if isinstance(value, float) and math.isnan(value) and "null" in properties[f.name].get("type", ()):
+            value = None  # a void number (xi_bound) where the schema has null for it
         obj[f.name] = value.tolist() if isinstance(value, np.ndarray) else value
     try:
         return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()

@@ -72,7 +72,9 @@ class SimulationResult:
     wall_s: float  # wall time of the loop (the deployment's design time excluded)
     # eq. 22 check (robust runs): ||xi|| with the controller's integral and the true e, de; its bound
     xi_norm: np.ndarray | None = None  # (k,)
-    xi_bound: np.ndarray | None = None  # (k,) eq. 22 of that cycle, C ||rho|| / (kappa_eff - 1)
+    # (k,) the ultimate bound of that cycle; NaN where its premise failed (saturated, rate-limited, a payload or a
+    # disturbance beyond disturbance_bound, the measurement noise outside the band)
+    xi_bound: np.ndarray | None = None
     rho10_norm: np.ndarray | None = None  # (k,) ||rho|| for the model errors x10 (paper Fig. 9), same states
 
     @property
@@ -119,6 +121,12 @@ def run(assembly: Assembly, plant_spec: PlantSpec, settings: ControlSettings, tr
     plant = Plant(assembly, plant_spec, library)
     rate = settings.rate_hz
     steps = int(round(duration_s * rate))
+    payload = plant_spec.payload_kg > 0.0
+    disturbance_start = plant_spec.disturbance_start_s if plant_spec.disturbance_nm else math.inf
+    disturbance_over = bool(plant_spec.disturbance_nm) and bool(np.any(
+        np.abs(plant_spec.disturbance_nm) > np.broadcast_to(np.asarray(settings.disturbance_bound, float), (model.dof,))))
+    band_q = settings.velocity_noise_sigmas * settings.sigma_q
+    band_qd = settings.velocity_noise_sigmas * settings.sigma_qd
     plant.reset(trajectory.sample(0.0).q)
     n = model.dof
     q_true, q_d = np.empty((steps, n)), np.empty((steps, n))
@@ -150,7 +158,11 @@ def run(assembly: Assembly, plant_spec: PlantSpec, settings: ControlSettings, tr
         kappa_c[k], kappa_eff[k], rho[k] = d.kappa_c, d.kappa_eff, d.rho_norm
         if robust and "nonfinite_input" not in d.flags:
             ctl = cycle.active.controller
-            xi_bound[k] = d.xi_bound
+            # the bound's premise beyond what the controller sees: the true robot inside the box (no payload),
+            # the disturbance within disturbance_bound, the measurement noise within the band
+            outside = payload or (k / rate >= disturbance_start and disturbance_over) or \
+                np.any(np.abs(q - q_true[k]) > band_q) or np.any(np.abs(qd - qd_true[k]) > band_qd)
+            xi_bound[k] = math.nan if outside else d.xi_bound
             xi_norm[k] = float(np.linalg.norm(ctl.integral))  # the e, de parts are added after the loop
             rho10[k] = float(np.linalg.norm(bound10.rho(q, qd, ctl.y) + ctl.deployment.friction(qd)[1]))
         saturated[k], rate_limited[k] = "saturated" in d.flags, "rate_limited" in d.flags
@@ -263,20 +275,24 @@ def metrics(result: SimulationResult) -> dict:
 
 
 def xi_metrics(result: SimulationResult) -> dict:
-    """eq. 22 against the run: how often ||xi|| was above that cycle's bound, over the run and
-    after the first cycle inside it (the transient), and how loose the bound was: the least ratio
-    of bound to ||xi|| over the cycles (1: attained)."""
+    """The ultimate bound against the run, on the cycles where its premise held (a finite bound): how
+    often ||xi|| was above it, over the run and after the first cycle inside it (the transient), how
+    loose it was (the least ratio of bound to ||xi||; 1: attained), and the fraction of cycles it was void."""
     if result.xi_norm is None:
         return {"xi_bound_max": None, "xi_norm_max": None, "xi_outside_bound_fraction": None,
-                "xi_outside_after_transient_fraction": None, "xi_bound_over_norm_min": None}
-    outside = result.xi_norm > result.xi_bound
+                "xi_outside_after_transient_fraction": None, "xi_bound_over_norm_min": None,
+                "xi_bound_void_fraction": None}
+    held = np.isfinite(result.xi_bound)
+    bound, norm = result.xi_bound[held], result.xi_norm[held]
+    outside = norm > bound
     inside = np.flatnonzero(~outside)
-    moving = result.xi_norm > 0
-    return {"xi_bound_max": float(result.xi_bound.max()), "xi_norm_max": float(result.xi_norm.max()),
-            "xi_outside_bound_fraction": float(outside.mean()),
-            "xi_outside_after_transient_fraction": float(outside[inside[0]:].mean()) if inside.size else 1.0,
-            "xi_bound_over_norm_min": float(np.min(result.xi_bound[moving] / result.xi_norm[moving]))
-            if moving.any() else None}
+    moving = norm > 0
+    return {"xi_bound_max": float(bound.max()) if bound.size else None, "xi_norm_max": float(result.xi_norm.max()),
+            "xi_outside_bound_fraction": float(outside.mean()) if bound.size else None,
+            "xi_outside_after_transient_fraction": float(outside[inside[0]:].mean()) if inside.size else
+            (1.0 if bound.size else None),
+            "xi_bound_over_norm_min": float(np.min(bound[moving] / norm[moving])) if moving.any() else None,
+            "xi_bound_void_fraction": float(1.0 - held.mean())}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -28,7 +28,10 @@ from shared.simulation import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV plant and control settings
-__all__ = ["COMPOSE", "ROOT", "PrivateBus", "anchored_session", "ServiceProcesses", "free_port", "gone", "running_config_api", "SCENARIO", "scenario_deployment", "service_processes", "shipped_stack", "started_stack", "stop_and_check",
+# the Panda's torque-noise band (its scenario's, paper Sec. V): with SCENARIO's IMPROV band its kappa floor (rho
+# with the measurement noise through K_D) is above its coupled gain cap, and the design is refused
+PANDA_BAND = {name: getattr(load_scenario("panda").control, name) for name in ("sigma_u_min", "sigma_u_max")}
+__all__ = ["COMPOSE", "ROOT", "PrivateBus", "anchored_session", "ServiceProcesses", "free_port", "gone", "running_config_api", "SCENARIO", "PANDA_BAND", "scenario_deployment", "service_processes", "shipped_stack", "started_stack", "stop_and_check",
            "wait_gone"]
 
 
@@ -190,10 +193,11 @@ STALL_TOLERANT = {"watchdog_periods": 250}
 
 def scenario_deployment(dep_id: str, assembly: str, settings: dict | None = None,
                         plant: dict | None = None) -> DeploymentMsg:
-    """A deployment of a shipped assembly with SCENARIO's control and plant settings and stall-tolerant
-    watchdogs (``settings`` and ``plant`` override some of them)."""
+    """A deployment of a shipped assembly with SCENARIO's control and plant settings (the Panda with its own
+    PANDA_BAND) and stall-tolerant watchdogs (``settings`` and ``plant`` override some of them)."""
+    band = PANDA_BAND if assembly == "panda" else {}
     return DeploymentMsg(dep_id, load_assembly(assembly).to_dict(),
-                         {**SCENARIO.control.to_dict(), **STALL_TOLERANT, **(settings or {})},
+                         {**SCENARIO.control.to_dict(), **band, **STALL_TOLERANT, **(settings or {})},
                          {**SCENARIO.plant.to_dict(), **STALL_TOLERANT, **(plant or {})}, time.time())
 
 

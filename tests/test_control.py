@@ -14,6 +14,7 @@ import pinocchio as pin
 import pytest
 
 from shared.assembly import load_assembly
+from shared.motion import SCENARIOS_ROOT
 from shared.control import (ControlSettings, Reference, make_controller, make_deployment)
 from shared.dynamics import pinocchio_model
 from shared.errors import InputError
@@ -21,6 +22,9 @@ from shared.model import build_model
 from services.cli.main import main
 from shared.tuner import mean_psd
 
+# the Panda at its scenario's settings (paper Sec. V): at the defaults (500 Hz, the IMPROV noise band) its
+# coupled gain cap is below the kappa floor and the design is refused
+PANDA = json.loads((SCENARIOS_ROOT / "panda.json").read_text())["control"]
 Q_REF = np.array([0.3, 0.5, -0.4, 0.8, 0.2, -0.3])
 E0 = np.array([0.02, -0.03, 0.01, 0.02, -0.02, 0.03])
 
@@ -119,7 +123,7 @@ def test_robust_term_makes_v_decrease_at_least_as_fast(paper5, integral):
 # One step against an independent recomputation
 # ---------------------------------------------------------------------------------------------
 def test_step_is_eq6_with_the_robust_term_and_the_kappa_floor(paper5):
-    ctl = controller(paper5, disturbance_bound=30.0)  # a large |d| bound: 1 + ||rho|| above kappa_init
+    ctl = controller(paper5, disturbance_bound=15.0)  # a large |d| bound: 1 + ||rho|| above kappa_init
     dep, g = ctl.deployment, ctl.deployment.gains
     rng = np.random.default_rng(0)
     q, qd = rng.uniform(-1, 1, 6), rng.uniform(-0.5, 0.5, 6)
@@ -139,7 +143,7 @@ def test_step_is_eq6_with_the_robust_term_and_the_kappa_floor(paper5):
     kappa = max(dep.gains.kappa_init, 1.0 + np.linalg.norm(rho))
     assert kappa > dep.gains.kappa_init and "kappa_floor" in r.diagnostics.flags
     assert r.diagnostics.kappa_eff == pytest.approx(kappa, rel=1e-12)
-    assert r.diagnostics.xi_bound == pytest.approx(dep.xi_bound_factor * np.linalg.norm(rho) / (kappa - 1), rel=1e-12)
+    assert r.diagnostics.xi_bound == pytest.approx(dep.ultimate(np.linalg.norm(rho), kappa), rel=1e-12)
     p = g.p_unit[-1]
     z = g.q_diag * (p[0] * integral + p[1] * e + p[2] * de)  # B^T P xi, P = P_unit x diag(m), constant
     np.testing.assert_allclose(r.tau_robust, kappa * z, rtol=1e-10)
@@ -170,7 +174,7 @@ def test_smoothed_coulomb_friction_and_its_residual(paper5):
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 @pytest.mark.parametrize("field", ["q", "qd", "ref.q", "ref.qd", "ref.qdd"])
 def test_nonfinite_input_gives_a_safe_finite_command(panda, bad, field):
-    ctl = controller(panda)
+    ctl = controller(panda, **PANDA)
     n = panda.dof
     q = np.array([0.1, -0.3, 0.2, -1.5, 0.1, 1.2, 0.3])
     qd = np.full(n, 0.05)
@@ -204,7 +208,7 @@ def test_nonfinite_input_gives_a_safe_finite_command(panda, bad, field):
 def test_step_results_kept_across_cycles_do_not_change(panda, kind):
     """A caller may keep a StepResult (the cycle keeps the last one, a TorqueCommand is built from its
     tau): the controller's later cycles, cut or not, never write into it."""
-    ctl = controller(panda, controller=kind)
+    ctl = controller(panda, **PANDA, controller=kind)
     rng = np.random.default_rng(5)
     q0 = np.array([0.1, -0.3, 0.2, -1.5, 0.1, 1.2, 0.3])
     kept = []

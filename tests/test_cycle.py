@@ -12,6 +12,7 @@ from shared.errors import InputError
 from shared.messages import DeploymentMsg, JointState, ReferenceSetpoint, TrajectoryRequest, flags_raised
 from shared.motion import scenario_trajectories
 from shared.trajectory import rest_configuration
+from stacks import PANDA_BAND
 
 FAST = {"mc_samples": 50, "watchdog_periods": 10}
 
@@ -37,7 +38,7 @@ def paper5():
 
 @pytest.fixture(scope="module")
 def panda():
-    return ready(message("panda", "pa", rate_hz=1000.0))
+    return ready(message("panda", "pa", rate_hz=1000.0, **PANDA_BAND))
 
 
 class Run:
@@ -182,7 +183,7 @@ def test_a_same_robot_redeploy_serves_the_new_id_at_once_and_switches_bumplessly
     run.cycle.on_reference(ReferenceSetpoint(1, run.q + 0.05, np.zeros(7), np.zeros(7)))
     for _ in range(5):
         last = run.cycle_once()
-    new = message("panda", "pa2", rate_hz=1000.0)
+    new = message("panda", "pa2", rate_hz=1000.0, **PANDA_BAND)
     assert run.cycle.announce(new)
     assert run.cycle_once(deployment_id="pa2") is not None  # relabelled states are served before the switch
     last = run.cycle.last_command

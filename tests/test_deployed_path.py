@@ -13,7 +13,7 @@ from shared.keys import robot_keys
 from shared.messages import DeploymentMsg, JointState, TorqueCommand, encode
 from shared.motion import scenario_trajectories
 from shared.trajectory import rest_configuration
-from stacks import service_processes
+from stacks import PANDA_BAND, service_processes
 from waiting import Recorder, wait_for
 
 STATES = 400
@@ -25,7 +25,7 @@ def test_the_service_commands_what_the_offline_cycle_commands(tmp_path):
     # the Panda at 1 kHz: its torque-rate limit binds; the tuner runs on every batch (no pause); a
     # watchdog of 100 s, since a recovery after a machine stall would reset the service's controller only
     settings = {"rate_hz": 1000.0, "mc_samples": 200, "tuner_window": 64, "tuner_pause_speed": 0.0,
-                "seed": 3, "watchdog_periods": 100_000}
+                "seed": 3, "watchdog_periods": 100_000, **PANDA_BAND}
     raw = DeploymentMsg("same-1", load_assembly("panda").to_dict(), settings)
     _, design = designed(deployment_spec(raw))
     msg = DeploymentMsg(raw.id, raw.assembly, raw.settings, design=design)  # as config_api publishes it

@@ -134,14 +134,16 @@ def test_kappa_max_is_where_the_fastest_pole_reaches_the_cap(paper5, integral):
     def fastest(kappa):
         return np.abs(np.roots(char + kappa * zpoly)).max()
 
-    kappas = np.linspace(0.0, 2.0 * g.kappa_max, 2001)
+    cap = g.kappa_max_decoupled  # III.C's per-joint loop; the coupled cap divides it by mu (test_coupled_loop)
+    kappas = np.linspace(0.0, 2.0 * cap, 2001)
     inside = np.array([fastest(k) <= g.omega_max * (1 + 1e-9) for k in kappas])
     largest = kappas[inside].max()
     step = kappas[1] - kappas[0]
-    assert abs(largest - g.kappa_max) <= step
-    assert inside[kappas <= g.kappa_max].all()  # no earlier crossing: the cap is the first one
-    assert np.all(np.roots(char + g.kappa_max * zpoly).real < 0)
-    assert robust_gain_cap(g.p_unit, g.kp[0], g.ki[0], g.kd[0], g.omega_max) == g.kappa_max
+    assert abs(largest - cap) <= step
+    assert inside[kappas <= cap].all()  # no earlier crossing: the cap is the first one
+    assert np.all(np.roots(char + cap * zpoly).real < 0)
+    assert robust_gain_cap(g.p_unit, g.kp[0], g.ki[0], g.kd[0], g.omega_max) == cap
+    assert g.kappa_max == cap / g.coupling and g.coupling > 1.0
     assert g.kappa_init == 40.0 < g.kappa_max
 
 

@@ -5,6 +5,7 @@ Coulomb reversals), the kappa floor against the sampling cap, physical mass boxe
 The regressor reference is an independent Newton-Euler regressor in 80-bit long double; the
 friction references are the library's own point models at drawn parameters and velocities.
 """
+import json
 import warnings
 from dataclasses import replace
 
@@ -12,6 +13,7 @@ import msgpack
 import numpy as np
 import pinocchio as pin
 import pytest
+import scipy.linalg
 
 from shared.assembly import load_assembly
 from shared.bounds import ExactHull, make_bound
@@ -23,6 +25,7 @@ from shared.library import FRICTION_MODELS, Uncertain, with_uncertainty
 from shared.library_loader import load_library
 from shared.messages import Diagnostics, decode, encode
 from shared.model import build_model
+from shared.motion import SCENARIOS_ROOT
 
 LD = np.longdouble
 
@@ -136,7 +139,9 @@ def test_friction_mismatch_under_velocity_noise_is_enclosed(name):
     (f0 smoothed at the measured qd) lies within rho = the bound at the measured qd plus the
     smoothing residual. Without the noise term (velocity_noise 0) it does not: checked below."""
     model = _friction_only(_model(name))
-    settings = ControlSettings(rate_hz=1000.0) if name == "panda" else ControlSettings()
+    # the friction part alone (rho_noise off); a friction-only model has no room for the robust term (flags on)
+    settings = replace(ControlSettings(rate_hz=1000.0) if name == "panda" else ControlSettings(), rho_noise=False,
+                       allow_kappa_over_cap=True, allow_sampled_instability=True)
     delta = settings.velocity_noise_sigmas * settings.sigma_qd
     dep = make_deployment(model, settings)
     bound = dep.bound
@@ -180,14 +185,19 @@ def test_coulomb_reversal_term_is_two_fc_inside_the_band_and_zero_outside(paper5
 # kappa floor against the sampling cap, negative masses, eq. 22
 # ---------------------------------------------------------------------------------------------
 def test_design_without_room_for_the_robust_term_is_refused_or_warned(paper5):
-    """At 30 Hz eq. 24 asks for omega above 2 pi f_s / 30: kappa_max = 0."""
+    """At 30 Hz eq. 24 asks for omega above 2 pi f_s / 30: kappa_max = 0; the sampled loop is then unstable at
+    the floor's gains with the command one period late."""
     slow = ControlSettings(rate_hz=30.0, psd_cutoff_hz=3.0, tuner_window=16)
     with pytest.raises(InputError) as err:
         make_deployment(paper5, slow)
     assert err.value.where == "control.rate_hz"
     assert "above the sampling cap" in err.value.reason and "kappa_max = 0" in err.value.reason
-    dep = make_deployment(paper5, replace(slow, allow_kappa_over_cap=True))
+    with pytest.raises(InputError) as err:
+        make_deployment(paper5, replace(slow, allow_kappa_over_cap=True))
+    assert err.value.where == "control.allow_sampled_instability" and "at delay 1" in err.value.reason
+    dep = make_deployment(paper5, replace(slow, allow_kappa_over_cap=True, allow_sampled_instability=True))
     assert dep.gains.kappa_max == 0.0 and any("sampling cap" in w for w in dep.warnings)
+    assert any("sampled loop" in w for w in dep.warnings) and not dep.guarantee["sampled"]["stable"]
     assert design_of(dep, "digest")["warnings"] == list(dep.warnings)
 
 
@@ -196,8 +206,12 @@ def test_floor_above_kappa_max_is_refused_or_warned(paper5):
     with pytest.raises(InputError) as err:
         make_deployment(paper5, big)
     assert err.value.where == "control.allow_kappa_over_cap" and "floor of eq. 27 wins" in err.value.reason
-    dep = make_deployment(paper5, replace(big, allow_kappa_over_cap=True))
-    assert len(dep.warnings) == 1 and "kappa_max" in dep.warnings[0]
+    # the floor (up to ~790) then drives the sampled loop beyond its margin: refused on its own setting
+    with pytest.raises(InputError) as err:
+        make_deployment(paper5, replace(big, allow_kappa_over_cap=True))
+    assert err.value.where == "control.allow_sampled_instability" and "gain margin" in err.value.reason
+    dep = make_deployment(paper5, replace(big, allow_kappa_over_cap=True, allow_sampled_instability=True))
+    assert len(dep.warnings) == 2 and "kappa_max" in dep.warnings[0] and "sampled loop" in dep.warnings[1]
     assert make_deployment(paper5).warnings == ()
 
 
@@ -209,28 +223,146 @@ def test_negative_lower_mass_is_refused():
     assert "21_body_2.mass" in err.value.where and "negative" in err.value.reason
 
 
-def test_eq22_bound_per_deployment_and_per_cycle(paper5):
-    dep = make_deployment(paper5)
-    g = dep.gains
-    # independent: the full 3n P, its eigenvalues and B^T P's singular values
+def _full(g, n):
+    """The full 3n P = blockdiag(m_i P_unit) in the order (int e, e, de) and its Q = -(A^T P + P A), eq. 16."""
     P = np.kron(g.p_unit, np.diag(g.q_diag))
+    A = np.block([[np.zeros((n, n)), np.eye(n), np.zeros((n, n))], [np.zeros((n, n)), np.zeros((n, n)), np.eye(n)],
+                  [-g.ki[0] * np.eye(n), -g.kp[0] * np.eye(n), -g.kd[0] * np.eye(n)]])
+    return P, -(A.T @ P + P @ A)
+
+
+def test_paper_formula_eq22_is_kept_under_its_label_and_its_step_fails_on_the_null_space(paper5):
+    """eq. 22's number is the paper's formula only: its step ||xi|| <= ||z|| / sigma_min(B^T P) fails for any xi
+    in the null space of B^T P (n x 3n, rank n), where z = 0 and ||xi|| is as large as one likes."""
+    dep = make_deployment(paper5)
+    g, n = dep.gains, paper5.dof
+    P, _ = _full(g, n)
     eig = np.linalg.eigvalsh(P)
-    sigma = np.linalg.svd(P[-paper5.dof:], compute_uv=False)
+    BtP = P[-n:]
+    sigma = np.linalg.svd(BtP, compute_uv=False)
     expected = (1.1 * g.lambda_m_max) / (g.lambda_min_min / 1.1 * sigma.min()) * np.sqrt(eig[-1] / eig[0])
-    assert dep.xi_bound_factor == pytest.approx(expected, rel=1e-9)
-    # eq. 19 with phi_P = 1: kappa_P = (kappa_eff - 1) / ||rho|| >= 1 by eq. 27, so C / kappa_P <= C
-    assert dep.xi_bound == dep.xi_bound_factor > 0
+    assert dep.guarantee["paper_formula_eq22"] == pytest.approx(expected, rel=1e-9)
+    null = scipy.linalg.null_space(BtP)
+    assert null.shape[1] == 2 * n
+    xi = 1e3 * null[:, 0]  # ||xi|| = 1000 with z = B^T P xi = 0
+    z = BtP @ xi
+    assert np.linalg.norm(z) <= 1e-9 * np.linalg.norm(xi)
+    assert np.linalg.norm(xi) > np.linalg.norm(z) / sigma.min() + 999.0  # the step of eq. 22 fails
+    # and the true dynamics move it: with u_r = kappa z = 0 there, V decreases only by xi^T Q xi, not by kappa
+    _, Q = _full(g, n)
+    assert xi @ Q @ xi > 0
+
+
+def test_ultimate_bound_per_deployment_and_per_cycle_from_the_full_matrices(paper5):
+    """The bound of docs/guarantee.md from the full 3n P and Q: sqrt(lambda_max(P) / lambda_min(P)) (c + sqrt(c^2 +
+    lambda_min(Q) r)) / lambda_min(Q), r = (||rho|| + kappa nu)^2 / (2 kappa lambda_m)."""
+    dep = make_deployment(paper5)
+    s, g, n = dep.settings, dep.gains, paper5.dof
+    P, Q = _full(g, n)
+    eig_p, lam_q = np.linalg.eigvalsh(P), np.linalg.eigvalsh(Q)[0]
+    k = s.velocity_noise_sigmas
+    noise = np.concatenate([np.zeros(n), np.full(n, k * s.sigma_q), np.full(n, k * s.sigma_qd)])  # e, de measured
+    nu = np.linalg.norm(np.abs(P[-n:]) @ noise)  # max ||B^T P n|| over the noise box: at a corner, signs aligned
+    c = np.linalg.norm(P[:, :n] @ np.full(n, k * s.sigma_q))  # P E n_e: the integrator integrates the noisy e
+    lam_m = dep.guarantee["lambda_m"]
+    assert lam_m <= g.lambda_min_min / s.eta and lam_m <= dep.guarantee["lambda_min_box_vertices"]
+
+    def bound(rho, kappa):
+        r = (rho + kappa * nu) ** 2 / (2 * kappa * lam_m)
+        return np.sqrt(eig_p[-1] / eig_p[0]) * (c + np.sqrt(c * c + lam_q * r)) / lam_q
+    assert dep.ultimate.nu >= nu * (1 - 1e-12)  # per joint |p_e| n_e + |p_de| n_de: the same corner
+    assert dep.ultimate.c >= c * (1 - 1e-12)
+    for rho, kappa in [(10.0, 40.0), (55.0, 56.0), (0.0, 100.0)]:
+        assert dep.ultimate(rho, kappa) == pytest.approx(bound(rho, kappa), rel=1e-9)
+    gt = dep.guarantee
+    floor, top = gt["kappa_floor_max"], max(g.kappa_max, gt["kappa_floor_max"])
+    assert gt["xi_bound"] == pytest.approx(max(bound(gt["rho_max"], floor), bound(gt["rho_max"], top)), rel=1e-9)
+    assert gt["xi_bound_noise_floor"] == pytest.approx(bound(0.0, top), rel=1e-9)
+    kappas = np.linspace(floor, g.kappa_max, 400)
+    best = kappas[np.argmin([bound(gt["rho_max"], kk) for kk in kappas])]
+    assert abs(gt["kappa_best"] - best) <= kappas[1] - kappas[0]
     ctl = make_controller(dep)
     q = np.full(6, 0.2)
     d = ctl.step(q, np.full(6, 0.5), Reference(q + 0.01, np.full(6, 0.5), np.zeros(6))).diagnostics
-    kappa_p = (d.kappa_eff - 1.0) / d.rho_norm
-    assert kappa_p >= 1.0 and d.xi_bound == pytest.approx(dep.xi_bound_factor / kappa_p, rel=1e-12)
+    assert d.xi_bound == pytest.approx(bound(d.rho_norm, d.kappa_eff), rel=1e-9)
 
 
-def test_diagnostics_xi_bound_is_optional_on_the_wire():
+def test_xi_bound_is_void_with_a_flag_where_the_command_is_cut(paper5):
+    ctl = make_controller(make_deployment(paper5))
+    q = np.full(6, 0.2)
+    d = ctl.step(q, np.zeros(6), Reference(q + 0.5, np.full(6, 3.0), np.zeros(6))).diagnostics  # far: saturates
+    assert "saturated" in d.flags and "xi_bound_void" in d.flags and np.isnan(d.xi_bound)
+    ctl = make_controller(make_deployment(paper5))
+    d = ctl.step(q, np.zeros(6), Reference(q, np.zeros(6), np.zeros(6))).diagnostics
+    assert not {"saturated", "rate_limited", "xi_bound_void"} & set(d.flags) and np.isfinite(d.xi_bound)
+
+
+def test_diagnostics_xi_bound_is_optional_on_the_wire_and_void_is_left_out():
     d = Diagnostics(1.0, "a", "trajectory", 40.0, 40.0, 2.0, None, 0.01, 10.0, 20.0, 0, 5, {}, [], 1, [0.0], [0.0],
                     0, 12.5)
     assert decode(encode(d), Diagnostics).xi_bound == 12.5
     raw = msgpack.unpackb(encode(d))
     del raw["xi_bound"]
-    assert decode(msgpack.packb(raw), Diagnostics).xi_bound == 0.0
+    assert np.isnan(decode(msgpack.packb(raw), Diagnostics).xi_bound)  # absent: void (a v1 reader takes 0.0)
+    void = replace(d, xi_bound=float("nan"))
+    assert "xi_bound" not in msgpack.unpackb(encode(void)) and np.isnan(decode(encode(void), Diagnostics).xi_bound)
+
+
+# ---------------------------------------------------------------------------------------------
+# The coupled, sampled, delayed loop, built here (scipy's matrix exponential), not by the design code
+# ---------------------------------------------------------------------------------------------
+def _scenario_settings(name):
+    scenario = {"paper-5": "paper-assemblies", "panda": "panda"}[name]
+    return ControlSettings(**json.loads((SCENARIOS_ROOT / f"{scenario}.json").read_text())["control"])
+
+
+def _loops(dep, M0, kappa):
+    """(continuous A_cl of (int e, e, de), sampled delay-1 loop of (int e_k-1, e_k, de_k, a_k-1)) of the nominal
+    plant M0 qdd = u, u = M0 y + kappa diag(m) P_unit[-1] xi, the command held over T (zero-order hold)."""
+    g, n, T = dep.gains, len(M0), 1.0 / dep.settings.rate_hz
+    G = np.linalg.solve(M0, np.diag(g.q_diag))
+    p = g.p_unit[-1]
+    I, Z = np.eye(n), np.zeros((n, n))
+    F = [g.ki[0] * I + kappa * p[0] * G, g.kp[0] * I + kappa * p[1] * G, g.kd[0] * I + kappa * p[2] * G]
+    A_cl = np.block([[Z, I, Z], [Z, Z, I], [-F[0], -F[1], -F[2]]])
+    # plant (e, de): e'' = -a, a held: exp([[A_p, B_p], [0, 0]] T) = [[Phi, Gamma], [0, I]]
+    aug = np.zeros((3 * n, 3 * n))
+    aug[:n, n:2 * n], aug[n:2 * n, 2 * n:] = I, -I
+    E = scipy.linalg.expm(aug * T)
+    Phi, Gamma = E[:2 * n, :2 * n], E[:2 * n, 2 * n:]
+    # ie_k = ie_k-1 + T e_k; a_k = F0 ie_k + F1 e_k + F2 de_k, applied over the next period
+    integrate = np.hstack([I, T * I, Z])
+    feedback = np.hstack([F[0], F[0] * T + F[1], F[2]])
+    S = np.zeros((4 * n, 4 * n))
+    S[:n, :3 * n] = integrate
+    S[n:3 * n, n:3 * n] = Phi
+    S[n:3 * n, 3 * n:] = Gamma
+    S[3 * n:, :3 * n] = feedback
+    return A_cl, S
+
+
+@pytest.mark.parametrize("name", ["paper-5", "panda"])
+def test_coupled_pole_within_the_cap_and_sampled_delayed_loop_stable_up_to_kappa_max(name):
+    """At 40 random states with the scenario's settings: the coupled loop's fastest pole is <= 1.05 omega_max at
+    kappa_max, and the sampled loop with the command one period late is stable for every kappa up to kappa_max.
+    At III.C's decoupled cap the Panda's coupled pole is far beyond omega_max: the check can fail."""
+    model = _model(name)
+    dep = make_deployment(model, _scenario_settings(name))
+    g = dep.gains
+    pm = pinocchio_model(model)
+    data = pm.createData()
+    qs = np.random.default_rng(24).uniform(model.limits.position_lower, model.limits.position_upper, (40, model.dof))
+    kappas = np.linspace(1.0, g.kappa_max, 9)
+    fastest_decoupled = 0.0
+    for q in qs:
+        M0 = np.array(pin.crba(pm, data, q))
+        M0 = np.triu(M0) + np.triu(M0, 1).T
+        A_cl, _ = _loops(dep, M0, g.kappa_max)
+        assert np.abs(np.linalg.eigvals(A_cl)).max() <= 1.05 * g.omega_max
+        for kappa in kappas:
+            _, S = _loops(dep, M0, kappa)
+            assert np.abs(np.linalg.eigvals(S)).max() < 1.0, (q, kappa)
+        A_dec, _ = _loops(dep, M0, g.kappa_max_decoupled)
+        fastest_decoupled = max(fastest_decoupled, np.abs(np.linalg.eigvals(A_dec)).max())
+    if name == "panda":
+        assert fastest_decoupled > 3.0 * g.omega_max

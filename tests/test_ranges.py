@@ -27,7 +27,8 @@ from waiting import Recorder, wait_for
 PROPERTIES = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
                                                                                HealthCheck.function_scoped_fixture])
 PER_ENTRY = {"q_weight": 3, "disturbance_nm": 2, "target": 2}  # list fields: the bad value in entry 0
-NOT_RANGED = {"controller", "integral", "bound_method", "tuner_psd", "allow_kappa_over_cap"}  # choices and flags
+NOT_RANGED = {"controller", "integral", "bound_method", "tuner_psd", "allow_kappa_over_cap", "rho_noise",
+              "allow_sampled_instability"}  # choices and flags
 OPTIONAL = {"integral_limit", "q_scale", "psd_cutoff_hz", "disturbance_start_s", "duration_s"}  # None: a default
 INT64_MAX = 2 ** 63 - 1
 

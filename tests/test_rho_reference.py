@@ -46,8 +46,10 @@ def logged(request):
     the bound's own: there the floor of eq. 27 is close to 1 + the reference), and the run's result."""
     scenario = load_scenario("paper-assemblies")
     # kappa_C starts at 1: the floor 1 + ||rho|| of eq. 27 is what kappa_eff is at first
+    # the noise-free part of rho (rho_noise off: its tightness is what is measured); the Panda at these 500 Hz
+    # settings is beyond the coupled cap and the sampled-loop margin: accepted with both flags
     settings = replace(scenario.control, disturbance_bound=0.2, mc_samples=200, kappa_init=1.0,
-                       allow_kappa_over_cap=True)
+                       allow_kappa_over_cap=True, rho_noise=False, allow_sampled_instability=True)
     assembly = load_assembly(request.param)
     model = build_model(assembly)
     calls = {}

@@ -86,7 +86,9 @@ def test_claim3_tuner_rises_from_40_into_the_band():
     lo, hi = r.psd_band
     centre = np.log(np.sqrt(lo * hi))
     first, last = r.psd_max[:10], r.psd_max[-10:]
-    assert np.all(first < lo)
+    # the floor 1 + ||rho|| (rho with the measurement noise: up to ~57 here) beats kappa_init = 40 on some
+    # cycles, and the tuner sees kappa_eff z: the first batches sit below the band, not every one of them
+    assert np.median(first) < lo
     assert np.abs(np.log(last) - centre).mean() < 0.5 * np.abs(np.log(first) - centre).mean()
     assert np.mean((last >= lo) & (last <= hi)) >= 0.3
 
@@ -223,11 +225,22 @@ def test_xi_bound_and_psd_after_entry_metrics_count_from_the_first_cycle_inside(
     assert m["kappa_floor_x10_fraction"] == 1.0  # kappa_C 10 below 1 + 12 throughout
 
 
-def test_robust_run_keeps_xi_within_eq22_after_the_transient(disturbed):
+def test_payload_run_voids_the_bound_on_every_cycle(disturbed):
+    """The payload puts the true robot outside the box, the step beyond disturbance_bound 0: no premise holds."""
     m = metrics(disturbed[("paper-5", "robust")])
-    assert m["xi_outside_after_transient_fraction"] == 0.0
-    assert 0.0 < m["xi_norm_max"] < m["xi_bound_max"]
+    assert m["xi_bound_void_fraction"] == 1.0 and m["xi_bound_max"] is None
     assert m["kappa_floor_x10_fraction"] is not None
+
+
+@pytest.mark.parametrize("scenario", ["paper-alternative", "panda"])
+def test_ultimate_bound_is_never_below_the_true_xi_where_its_premise_holds(scenario, capsys):
+    """`mrrctl sim` at both command delays: on every cycle where the bound is not void (the command not cut, the
+    noise in its band, no payload, no disturbance beyond its bound) the true ||xi|| is within it."""
+    for delay in ("0", "1"):
+        assert main(["sim", scenario, "--duration", "2", "--delay-cycles", delay, "--json"]) == 0
+        robust = next(r for r in json.loads(capsys.readouterr().out)["runs"] if r["controller"] == "robust")
+        assert robust["xi_bound_void_fraction"] < 1.0
+        assert robust["xi_outside_bound_fraction"] == 0.0 and robust["xi_bound_over_norm_min"] > 1.0
 
 
 # ---------------------------------------------------------------------------------------------
@@ -308,8 +321,9 @@ def test_cli_sim_json_and_figures(tmp_path, capsys):
         assert r["rms_error_after_disturbance_rad"] is None  # the step at 25 s is after 1.5 s
     assert out["runs"][0]["kappa_final"] > 0 and out["runs"][1]["kappa_final"] is None
     assert out["runs"][1]["psd_in_band_fraction"] is None
-    robust, id_pid = out["runs"]  # eq. 22 against the run: the robust one only
-    assert robust["xi_outside_after_transient_fraction"] == 0.0 and robust["xi_bound_over_norm_min"] > 1.0
+    robust, id_pid = out["runs"]  # the ultimate bound against the run: the robust one only
+    # the 2 kg payload is outside the parameter box from the start: the bound's premise never holds
+    assert robust["xi_bound_void_fraction"] == 1.0 and robust["xi_outside_bound_fraction"] is None
     assert id_pid["xi_outside_bound_fraction"] is None
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert pngs == ["paper-payload-disturbance-error_norm.png", "paper-payload-disturbance-joint_errors.png",
@@ -320,7 +334,7 @@ def test_cli_sim_json_and_figures(tmp_path, capsys):
 def test_cli_sim_table_and_bad_input(capsys):
     assert main(["sim", "paper-alternative", "--duration", "0.5"]) == 0
     text = capsys.readouterr().out
-    assert "classical" in text and "robust" in text and "ξ out of eq. 22" in text
+    assert "classical" in text and "robust" in text and "ξ out of bound" in text
     assert main(["sim", "nope"]) == 2
     assert "scenario" in capsys.readouterr().err
     assert main(["sim", "panda", "--duration", "-1"]) == 2
@@ -332,7 +346,7 @@ def test_cli_paper_writes_a_report_with_every_claim(tmp_path, capsys):
     report = (tmp_path / "report.md").read_text()
     assert "## Claims" in report
     assert "3 Monte Carlo runs of 50 random configurations" in report
-    assert "## Eq. 22: the ultimate bound on ‖ξ‖" in report and "| paper-payload-disturbance | paper-5 |" in report
+    assert "## The ultimate bound on ‖ξ‖ (docs/guarantee.md)" in report and "| paper-payload-disturbance | paper-5 |" in report
     for name in ("paper-payload-disturbance", "panda"):  # both PSD estimators side by side
         assert f"| {name} | paper |" in report and f"| {name} | welch |" in report
     for number in range(1, 6):

@@ -79,6 +79,22 @@ def deploy_and_wait(api: str, body: dict, timeout_s: float, requested_by: str,
             time.sleep(0.05)
 
 
+def guarantee_lines(g: dict) -> list[str]:
+    """The robust design's verdicts (a summary's ``guarantee``) as lines of text; [] for the baselines."""
+    if not g:
+        return []
+    sampled = g["sampled"]
+    radius = ", ".join(f"{r:.6f} ({d.replace('_', ' ')})" for d, r in sampled["spectral_radius"].items())
+    return [f"coupling mu {g['mu']:.4g}: kappa_max {g['kappa_max']:.4g} (coupled), {g['kappa_max_decoupled']:.4g} "
+            f"(decoupled, III.C)",
+            f"sampled loop over kappa in [{sampled['kappa_range'][0]:.4g}, {sampled['kappa_range'][1]:.4g}]: spectral "
+            f"radius {radius}, gain margin {sampled['gain_margin']:.3g} (needs {sampled['required_gain_margin']:g}): "
+            + ("stable" if sampled["stable"] else "NOT stable"),
+            f"ultimate bound ||xi|| <= {g['xi_bound']:.4g} at max ||rho|| {g['rho_max']:.4g} (noise floor "
+            f"{g['xi_bound_noise_floor']:.4g}, least {g['xi_bound_at_kappa_best']:.4g} at kappa {g['kappa_best']:.4g}); "
+            f"the paper's formula (eq. 22): {g['paper_formula_eq22']:.4g}"]
+
+
 def describe(record: dict) -> str:
     s = record["summary"]
     gains = s["gains"]
@@ -86,7 +102,21 @@ def describe(record: dict) -> str:
     return (f"deployment {record['id']} of {record['assembly_name']} is active after {took:.2f} s: "
             f"{s['dof']} joints, {s['total_mass_kg']:.4g} kg, kp {gains['kp'][0]:.4g} ki {gains['ki'][0]:.4g} "
             f"kd {gains['kd'][0]:.4g}, kappa_C {s['kappa_init']:.4g} (max {s['kappa_max']:.4g})"
+            + "".join(f"\n{line}" for line in guarantee_lines(s.get("guarantee") or {}))
             + "".join(f"\nwarning: {w}" for w in s.get("warnings", [])))
+
+
+def dry_run(api: str, body: dict, requested_by: str) -> dict:
+    """POST /assemblies with dry_run: the design and its verdicts, nothing deployed; InputError on a 422."""
+    headers = {"X-Requested-By": requested_by, **auth_headers()}
+    with httpx.Client(base_url=api, timeout=60.0, headers=headers) as client:
+        answer = client.post("/assemblies", json={**body, "dry_run": True})
+        if answer.status_code == 422:
+            detail = answer.json()["detail"]
+            raise InputError(detail["where"], detail["reason"])
+        if answer.status_code == 401:
+            raise DeployFailed(f"the config_api refused the request: {answer.json()['detail']['reason']}")
+        return answer.raise_for_status().json()
 
 
 def add_parser(subparsers) -> None:
@@ -99,6 +129,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--plant", type=Path, metavar="JSON", help="simulated-plant overrides (PlantSpec fields)")
     p.add_argument("--timeout", type=float, default=60.0, metavar="S", help="how long to wait for it (default 60)")
     p.add_argument("--json", action="store_true", help="print the deployment record as JSON")
+    p.add_argument("--dry-run", action="store_true", help="only design it: print the design and its verdicts, "
+                                                          "deploy nothing")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -108,9 +140,18 @@ def run(args: argparse.Namespace) -> int:
         body["settings"] = read_json(args.settings, "--settings")
     if args.plant is not None:
         body["plant"] = read_json(args.plant, "--plant")
+    requested_by = f"mrrctl deploy ({getpass.getuser()}@{socket.gethostname()})"
     try:
-        record = deploy_and_wait(args.api, body, args.timeout,
-                                 f"mrrctl deploy ({getpass.getuser()}@{socket.gethostname()})")
+        if args.dry_run:
+            answer = dry_run(args.api, body, requested_by)
+            s = answer["summary"]
+            print(json.dumps(answer, indent=2) if args.json else "\n".join(
+                [f"dry run (nothing deployed): {s['dof']} joints, kp {s['gains']['kp'][0]:.4g} ki "
+                 f"{s['gains']['ki'][0]:.4g} kd {s['gains']['kd'][0]:.4g}, kappa_C {s['kappa_init']:.4g} "
+                 f"(max {s['kappa_max']:.4g})"] + guarantee_lines(s.get("guarantee") or {})
+                + [f"warning: {w}" for w in s["warnings"]]))
+            return 0
+        record = deploy_and_wait(args.api, body, args.timeout, requested_by)
     except DeployFailed as e:
         print(f"mrrctl deploy: {e}")
         return 1

@@ -11,7 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
+from services.cli.deploy import guarantee_lines, read_json
 from shared.assembly import load_assembly
+from shared.control import ControlSettings, make_deployment
 from shared.dynamics import gravity_torque, mass_matrix, pinocchio_model
 from shared.errors import InputError
 from shared.inertia import INERTIA_ORDER
@@ -40,6 +42,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--model-error", metavar="SPEC.json", type=Path,
                    help="write the MJCF with 'true' parameters perturbed by this model-error spec (needs --mjcf, --seed)")
     p.add_argument("--seed", type=int, help="seed of the model-error draw")
+    p.add_argument("--settings", metavar="JSON", type=Path,
+                   help="control settings (ControlSettings fields) of the design shown (default: the defaults)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
 
 
@@ -116,6 +120,21 @@ def model_report(model: RobotModel, q: np.ndarray | None = None) -> dict:
     return report
 
 
+def design_report(model: RobotModel, settings: ControlSettings) -> dict:
+    """The controller design at ``settings``: gains, kappa_init, and the robust design's verdicts
+    (``guarantee``: mu, kappa_max coupled and decoupled, the sampled-loop margin, the ultimate bound), or
+    the refusal (``refused``: where, reason)."""
+    try:
+        dep = make_deployment(model, settings)
+    except InputError as e:
+        return {"controller": settings.controller, "rate_hz": settings.rate_hz,
+                "refused": {"where": e.where, "reason": e.reason}}
+    g = dep.gains
+    return {"controller": settings.controller, "rate_hz": settings.rate_hz, "kp": float(g.kp[0]),
+            "ki": float(g.ki[0]), "kd": float(g.kd[0]), "kappa_init": g.kappa_init, "kappa_max": g.kappa_max,
+            "guarantee": dep.guarantee, "warnings": list(dep.warnings)}
+
+
 def _fmt(values) -> str:
     return " ".join(f"{v:.6g}" for v in np.ravel(values))
 
@@ -142,6 +161,15 @@ def _table(report: dict) -> str:
         lines += ["", f"at q = [{_fmt(r['q_rad'])}] rad (nominal, no friction):",
                   f"gravity torque N m: [{_fmt(r['gravity_torque'])}]", "mass matrix kg m^2 (armature included):"]
         lines += [f"  {' '.join(f'{v:>11.5g}' for v in row)}" for row in r["mass_matrix"]]
+    d = r["design"]
+    lines += ["", f"design ({d['controller']} at {d['rate_hz']:g} Hz):"]
+    if "refused" in d:
+        lines.append(f"  refused: {d['refused']['where']}: {d['refused']['reason']}")
+    else:
+        lines.append(f"  kp {d['kp']:.4g} ki {d['ki']:.4g} kd {d['kd']:.4g}, kappa_C {d['kappa_init']:.4g} "
+                     f"(max {d['kappa_max']:.4g})")
+        lines += [f"  {line}" for line in guarantee_lines(d["guarantee"])]
+        lines += [f"  warning: {w}" for w in d["warnings"]]
     return "\n".join(lines)
 
 
@@ -189,7 +217,10 @@ def run(args: argparse.Namespace) -> int:
             note = (f"true parameters drawn from model-error spec {args.model_error.name} "
                     f"{json.dumps(asdict(spec))} with seed {args.seed}").replace("--", "- -")
         outputs.append(("--mjcf", args.mjcf, mjcf_string(plant, note=note)))
+    settings = ControlSettings.from_dict(read_json(args.settings, "--settings"), "--settings") \
+        if args.settings is not None else ControlSettings()
     report = model_report(model, q)
+    report["design"] = design_report(model, settings)
     _write_all(outputs)
     if args.json:
         report["written"] = {flag.lstrip("-"): str(path) for flag, path, _ in outputs}

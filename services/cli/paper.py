@@ -177,14 +177,15 @@ def estimator_lines(estimators: list[tuple[str, str, float, dict]]) -> list[str]
 
 
 def xi_lines(sections: list[tuple], factors: dict[str, dict]) -> list[str]:
-    """eq. 22 against the robust runs at delay 0, and what its constant C is made of (``factors``:
-    per assembly, see ``bound_factors``)."""
-    lines = ["## Eq. 22: the ultimate bound on ‖ξ‖", "",
-             "Per cycle the bound is C / κ_P with κ_eff = κ_P ‖ρ‖ + φ_P, φ_P = 1 (eq. 19), i.e. C ‖ρ‖ / (κ_eff − 1); "
-             "per deployment it is C (κ_P ≥ 1 by eq. 27). ξ = (∫e, e, ė) with the true e, ė. Constant P, "
-             "noise-aware ρ.", "",
-             "| scenario | assembly | max ‖ξ‖ | max bound | min bound / ‖ξ‖ | ‖ξ‖ outside | outside after transient |"
-             " κ_C < 1 + ‖ρ×10‖ |", "|---|---|---|---|---|---|---|---|"]
+    """The ultimate bound (docs/guarantee.md) against the robust runs at delay 0, and each scenario's design
+    verdicts (``factors``: per assembly, ``bound_factors``: the deployment's guarantee)."""
+    lines = ["## The ultimate bound on ‖ξ‖ (docs/guarantee.md)", "",
+             "Per cycle: √(λ_max(P)/λ_min(P)) (c + √(c² + λ_min(Q) r)) / λ_min(Q), r = (‖ρ‖ + κ_eff ν)² / (2 κ_eff λ_m), "
+             "void (not counted) where its premise fails: the command saturated or rate-limited, a payload or a "
+             "disturbance beyond disturbance_bound, the measurement noise outside its ±k σ band. ξ = (∫e, e, ė) with "
+             "the true e, ė.", "",
+             "| scenario | assembly | max ‖ξ‖ | max bound | min bound / ‖ξ‖ | ‖ξ‖ outside | void | κ_C < 1 + ‖ρ×10‖ |",
+             "|---|---|---|---|---|---|---|---|"]
     for scenario, _, delay, records, _ in sections:
         if delay != 0:
             continue
@@ -192,29 +193,26 @@ def xi_lines(sections: list[tuple], factors: dict[str, dict]) -> list[str]:
             if r["controller"] == "robust":
                 lines.append(f"| {scenario.name} | {r['assembly']} | {_fmt(r['xi_norm_max'])} | "
                              f"{_fmt(r['xi_bound_max'])} | {_fmt(r['xi_bound_over_norm_min'])} | "
-                             f"{_fmt(r['xi_outside_bound_fraction'])} | "
-                             f"{_fmt(r['xi_outside_after_transient_fraction'])} | "
+                             f"{_fmt(r['xi_outside_bound_fraction'])} | {_fmt(r['xi_bound_void_fraction'])} | "
                              f"{_fmt(r['kappa_floor_x10_fraction'])} |")
-    lines += ["", "The bound holds but is loose by the paper's formula itself: C = λ_M / (λ_m σ_min(BᵀP)) · "
-              "√(λ_max(P) / λ_min(P)) (λ_M = η λ_M,max, λ_m = λ_min,min / η over the Monte Carlo), and its "
-              "factors are:", "", "| assembly | C | λ_M / λ_m | 1 / σ_min(BᵀP) | √cond(P) |", "|---|---|---|---|---|"]
-    for name, f in factors.items():
-        lines.append(f"| {name} | {_fmt(f['c'])} | {_fmt(f['mass_ratio'])} | {_fmt(f['inverse_sigma'])} | "
-                     f"{_fmt(f['sqrt_cond'])} |")
-    return lines + ["", "1 / σ_min(BᵀP) stands for ‖ξ‖ ≤ ‖z‖ / σ_min(BᵀP), which BᵀP (n × 3n) gives only on "
-                        "the directions it sees, and √cond(P) is large because P weighs ∫e, e and ė very "
-                        "differently; neither depends on the run, so the bound is far above the error "
-                        "whatever the tracking.", ""]
+    lines += ["", "The design's verdicts per deployment (mu: the coupling of the robust term's loop; the sampled loop "
+              "checked at delays 0 and 1 over κ in [1, max(κ_max, 1 + max ‖ρ‖)]; eq. 22's number is the paper's "
+              "formula, not a bound: its step ‖ξ‖ ≤ ‖z‖ / σ_min(BᵀP) fails on the null space of BᵀP):", "",
+              "| assembly | μ | κ_max coupled | κ_max decoupled | radius delay 0 / 1 | gain margin | bound | noise floor "
+              "| κ minimising | the paper's formula (eq. 22) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, g in factors.items():
+        sampled = g["sampled"]
+        radius = " / ".join(f"{r:.6f}" for r in sampled["spectral_radius"].values())
+        lines.append(f"| {name} | {_fmt(g['mu'])} | {_fmt(g['kappa_max'])} | {_fmt(g['kappa_max_decoupled'])} | "
+                     f"{radius} | {_fmt(sampled['gain_margin'])} | {_fmt(g['xi_bound'])} | "
+                     f"{_fmt(g['xi_bound_noise_floor'])} | {_fmt(g['kappa_best'])} | {_fmt(g['paper_formula_eq22'])} |")
+    return lines + ["", "The bound is valid but loose: √cond(P) is large (P weighs ∫e, e and ė very differently), "
+                        "λ_min(Q) small, and the noise terms grow with κ.", ""]
 
 
 def bound_factors(scenario) -> dict:
-    """The factors of eq. 22's C for the scenario's first assembly, as ``xi_lines`` shows them."""
-    s = scenario.control
-    g = make_deployment(build_model(scenario.assemblies[0]), s).gains
-    eig = np.linalg.eigvalsh(np.kron(g.p_unit, np.diag(g.q_diag)))
-    sigma = float(g.q_diag.min() * np.linalg.norm(g.p_unit[-1]))
-    return {"c": g.ultimate_bound_factor(s.eta), "mass_ratio": s.eta * s.eta * g.lambda_m_max / g.lambda_min_min,
-            "inverse_sigma": 1.0 / sigma, "sqrt_cond": math.sqrt(eig[-1] / eig[0])}
+    """The design's guarantee for the scenario's first assembly, as ``xi_lines`` shows it."""
+    return make_deployment(build_model(scenario.assemblies[0]), scenario.control).guarantee
 
 
 def report_markdown(sections: list[tuple], claims: dict[int, list[Claim]], seed, out_dir: Path,

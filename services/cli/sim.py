@@ -17,9 +17,10 @@ TABLE_COLUMNS = (("rms_error_rad", "RMS ‖e‖ rad"), ("max_error_rad", "max �
                  ("rms_error_after_disturbance_rad", "RMS after dist."), ("torque_rms_nm", "RMS τ N m"),
                  ("torque_highfreq_rms_nm", "HF RMS τ N m"), ("kappa_final", "κ_C final"),
                  ("psd_in_band_fraction", "PSD in band"), ("rate_limited_fraction", "rate-limited"),
-                 ("xi_outside_bound_fraction", "ξ out of eq. 22"),
+                 ("xi_outside_bound_fraction", "ξ out of bound"),
                  ("xi_outside_after_transient_fraction", "… after transient"),
-                 ("xi_bound_over_norm_min", "eq. 22 / ‖ξ‖ min"), ("realtime_factor", "realtime ×"))
+                 ("xi_bound_over_norm_min", "bound / ‖ξ‖ min"), ("xi_bound_void_fraction", "bound void"),
+                 ("realtime_factor", "realtime ×"))
 
 
 def add_parser(subparsers) -> None:

@@ -25,8 +25,8 @@ from .auth import Tokens, requester
 from .deployer import Deployer, check_library, shipped_library_names
 from .limits import MAX_BODY_BYTES, BodyLimit
 from .schemas import (CHANGES, INVALID, NOT_FOUND, AssemblyCreated, AssemblyIn, AssemblyOut, DeploymentList,
-                      DeploymentOut, DeploymentState, ErrorAnswer, Health, LibraryInfo, ModuleInfo, TrajectoryAccepted,
-                      TrajectoryIn, UncertaintyIn, UncertaintyOut)
+                      DeploymentOut, DeploymentState, DesignAnswer, ErrorAnswer, Health, LibraryInfo, ModuleInfo,
+                      TrajectoryAccepted, TrajectoryIn, UncertaintyIn, UncertaintyOut)
 from .store import DeploymentRow
 from .topology import TopologyFollower, router as topology
 
@@ -67,12 +67,16 @@ motion = APIRouter(tags=["motion"], responses=INVALID)
 service = APIRouter(tags=["service"], responses=INVALID)
 
 
-@assemblies.post("/assemblies", status_code=status.HTTP_202_ACCEPTED, response_model=AssemblyCreated,
-                 responses=CHANGES)
+@assemblies.post("/assemblies", status_code=status.HTTP_202_ACCEPTED, response_model=AssemblyCreated | DesignAnswer,
+                 responses={**CHANGES, 200: {"model": DesignAnswer, "description": "dry_run: the design, nothing deployed"}})
 async def post_assembly(body: AssemblyIn, request: Request, requested_by: Requester,
                         deployer: Deployer = Depends(get_deployer)):
     """Validate the assembly with the real model builder, compute its deployment and publish it.
-    The answer comes once it is published; it is ``active`` when the controller reports it running."""
+    The answer comes once it is published; it is ``active`` when the controller reports it running.
+    With ``dry_run``: the whole design and its verdicts (200), nothing stored or published."""
+    if body.dry_run:
+        described, design = await deployer.dry_run(body)
+        return JSONResponse(DesignAnswer(summary=described, design=design).model_dump(mode="json"))
     client = request.headers.get("x-requested-by", "")[:200]
     assembly_id, row = await deployer.deploy(body, requested_by, client)
     return AssemblyCreated(assembly_id=assembly_id, deployment_id=row.id, status=row.status, summary=row.summary)

@@ -60,7 +60,7 @@ def summary(deployment: Deployment, design: dict) -> dict:
             "gains": {"kp": gains.kp.tolist(), "ki": gains.ki.tolist(), "kd": gains.kd.tolist()},
             "kappa_init": gains.kappa_init, "kappa_max": gains.kappa_max, "lambda_m_max": gains.lambda_m_max,
             "design_digest": design["digest"], "warnings": list(deployment.warnings),
-            "xi_bound": deployment.xi_bound}
+            "xi_bound": deployment.xi_bound, "guarantee": design.get("guarantee", {})}
 
 
 def shipped_library_names() -> list[str]:
@@ -153,6 +153,20 @@ class Deployer:
         body = self.store.assembly(row.assembly_id).body
         return DeploymentMsg(id=row.id, assembly=assembly_from_dict(body).to_dict(), settings=row.settings,
                              plant=row.plant, created=row.created, uncertainty=row.uncertainty, design=row.design)
+
+    async def dry_run(self, request: AssemblyIn) -> tuple[dict, dict]:
+        """(summary, design) of ``request`` as ``deploy`` would make them (InputError as it would refuse),
+        nothing stored, nothing published."""
+        body = request.assembly_dict()
+        check_library(body["library"])
+        override = self.store.uncertainty(body["library"])
+        draft = DeploymentMsg(id=_DRAFT, assembly=body, settings=dict(request.settings or {}),
+                              plant=dict(request.plant or {}), uncertainty=None if override is None else override.spec)
+        spec, holding = await asyncio.to_thread(self._checked, draft)
+        deployment, design = await asyncio.to_thread(designed, spec)
+        described = summary(deployment, design)
+        described["warnings"] += holding
+        return described, design
 
     async def deploy(self, request: AssemblyIn, requested_by: str, client: str = "") -> tuple[int, DeploymentRow]:
         """Validate, store, design, publish. A bad assembly, settings or plant spec: InputError, nothing

@@ -57,10 +57,12 @@ class AssemblyIn(BaseModel):
     description: str | None = None
     settings: Overrides | None = Field(None, description="ControlSettings fields (shared/control.py)")
     plant: Overrides | None = Field(None, description="PlantSpec fields (shared/plant_spec.py) for a simulated plant")
+    dry_run: bool = Field(False, description="true: answer the whole design and its verdicts (200), store and "
+                                             "deploy nothing")
 
     def assembly_dict(self) -> dict:
         """The assembly JSON proper, as ``shared.assembly.assembly_from_dict`` reads it."""
-        return self.model_dump(exclude={"settings", "plant"}, exclude_none=True)
+        return self.model_dump(exclude={"settings", "plant", "dry_run"}, exclude_none=True)
 
 
 class Gains(BaseModel):
@@ -92,8 +94,15 @@ class DeploymentSummary(BaseModel):
                                                         "from and shipped with; null: stored before designs were")
     warnings: list[str] = Field([], description="what the deployment may not do, e.g. hold itself against gravity "
                                                 "everywhere in its joint range (shared/feasibility.py)")
-    xi_bound: float | None = Field(None, description="eq. 22: the ultimate bound on ||xi|| of the robust controller "
-                                                     "(0 for the baselines; null: stored before it was computed)")
+    xi_bound: float | None = Field(None, description="the ultimate bound on ||xi|| of the robust controller at the "
+                                                     "largest ||rho|| of the design's states (docs/guarantee.md; 0 for "
+                                                     "the baselines; null: stored before it was computed)")
+    guarantee: dict[str, Any] | None = Field(None, description="the robust design's verdicts on the loop that runs: "
+                                                               "mu, kappa_max (coupled) and kappa_max_decoupled, the "
+                                                               "sampled-loop check (spectral radius at delays 0 and 1, "
+                                                               "gain margin), the ultimate bound, its noise floor, the "
+                                                               "kappa minimising it, eq. 22's number (the paper's "
+                                                               "formula); {} for the baselines")
 
 
 class AssemblyCreated(BaseModel):
@@ -101,6 +110,13 @@ class AssemblyCreated(BaseModel):
     deployment_id: str
     status: str = Field(description="pending: published, waiting for the controller to run it")
     summary: DeploymentSummary
+
+
+class DesignAnswer(BaseModel):
+    dry_run: Literal[True] = True
+    summary: DeploymentSummary
+    design: dict[str, Any] = Field(description="the design the deployment would ship: gains, classical constants, "
+                                               "warnings, guarantee")
 
 
 class AssemblyOut(BaseModel):
