@@ -115,6 +115,24 @@ def test_readable_table(capsys):
         json.loads(out)
 
 
+def test_the_design_and_its_verdicts_in_the_table_and_the_json(capsys, tmp_path):
+    """mu, kappa_max coupled and decoupled, the sampled-loop margin and the bound; the Panda at the default
+    settings (500 Hz, the IMPROV noise band) is refused, at its scenario's settings designed."""
+    rc, out, _ = _run(capsys, "paper-5")
+    assert rc == 0 and "coupling mu" in out and "(decoupled, III.C)" in out and "gain margin" in out
+    assert "ultimate bound" in out and "the paper's formula (eq. 22)" in out
+    rc, out, _ = _run(capsys, "panda", "--json")
+    refused = json.loads(out)["design"]["refused"]
+    assert refused["where"] == "control.allow_kappa_over_cap" and "kappa_max" in refused["reason"]
+    settings = tmp_path / "panda.json"
+    settings.write_text(json.dumps(json.loads((ROOT / "deploy" / "scenarios" / "panda.json").read_text())["control"]))
+    rc, out, _ = _run(capsys, "panda", "--json", "--settings", settings)
+    g = json.loads(out)["design"]["guarantee"]
+    assert g["kappa_max"] == pytest.approx(g["kappa_max_decoupled"] / g["mu"]) and g["mu"] > 5
+    assert g["sampled"]["stable"] and g["sampled"]["gain_margin"] >= 2.0
+    assert set(g["sampled"]["spectral_radius"]) == {"delay_0", "delay_1"}
+
+
 def test_model_error_mjcf_holds_the_true_parameters(capsys, tmp_path):
     spec = tmp_path / "sec4.json"
     spec.write_text(json.dumps({"mass": 0.04, "inertia": 0.04, "com": 0.02, "friction": 0.08}))

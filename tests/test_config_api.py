@@ -18,6 +18,7 @@ import services.config_api.deployer as deployer_module
 import shared.control
 import shared.deployment
 from services.cli.deploy import describe
+from services.cli.main import main
 from services.config_api.deployer import Deployer
 from services.config_api.schemas import AssemblyIn
 from services.config_api.store import MIGRATIONS, Store
@@ -342,9 +343,37 @@ def test_a_design_beyond_the_sampling_cap_is_refused_or_deployed_with_its_warnin
     assert detail["where"].endswith("rate_hz") and "above the sampling cap" in detail["reason"], detail
     answer = httpx.post(f"{api['url']}/assemblies",
                         json={**PAPER_2, "settings": {**slow, "allow_kappa_over_cap": True}})
+    assert answer.status_code == 422  # then the sampled loop: unstable with the command one period late
+    detail = answer.json()["detail"]
+    assert detail["where"] == "control.allow_sampled_instability" and "at delay 1" in detail["reason"], detail
+    both = {**slow, "allow_kappa_over_cap": True, "allow_sampled_instability": True}
+    answer = httpx.post(f"{api['url']}/assemblies", json={**PAPER_2, "settings": both})
     assert answer.status_code == 202, answer.text
     assert any("sampling cap" in w for w in answer.json()["summary"]["warnings"])
     latest = httpx.get(f"{api['url']}/deployment").json()["latest"]
     assert any("sampling cap" in w for w in latest["summary"]["warnings"]) and latest["summary"]["xi_bound"] > 0
+    assert any("sampled loop" in w for w in latest["summary"]["warnings"])
+    assert latest["summary"]["guarantee"]["sampled"]["stable"] is False
     printed = describe({**latest, "activated": latest["created"] + 1.0})  # what `mrrctl deploy` prints once active
     assert "\nwarning: " in printed and "sampling cap" in printed.split("\nwarning: ", 1)[1]
+    assert "NOT stable" in printed and "coupling mu" in printed
+
+
+def test_dry_run_answers_the_whole_design_and_deploys_nothing(api, capsys):
+    """POST /assemblies with dry_run (and `mrrctl deploy --dry-run`): the design and its verdicts, nothing stored
+    (GET /deployments unchanged), nothing published; a refusal is the same 422 as a real request's."""
+    before, stored = httpx.get(f"{api['url']}/deployments").json(), rows(api["db"])
+    answer = httpx.post(f"{api['url']}/assemblies", json={**PAPER_2, "dry_run": True}, timeout=60)
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    assert body["dry_run"] is True and set(body["design"]) >= {"gains", "guarantee", "warnings", "digest"}
+    g = body["summary"]["guarantee"]
+    assert g["kappa_max"] == pytest.approx(g["kappa_max_decoupled"] / g["mu"]) and g["sampled"]["stable"]
+    assert body["summary"]["kappa_max"] == g["kappa_max"] and body["design"]["guarantee"] == g
+    refused = httpx.post(f"{api['url']}/assemblies", json={**PAPER_2, "dry_run": True,
+                                                         "settings": {"disturbance_bound": 300.0}}, timeout=60)
+    assert refused.status_code == 422 and refused.json()["detail"]["where"] == "control.allow_kappa_over_cap"
+    assert main(["deploy", str(ROOT / "deploy" / "assemblies" / "paper-2.json"), "--api", api["url"], "--dry-run"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("dry run (nothing deployed)") and "coupling mu" in printed and "gain margin" in printed
+    assert httpx.get(f"{api['url']}/deployments").json() == before and rows(api["db"]) == stored

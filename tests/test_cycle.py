@@ -206,6 +206,9 @@ def test_another_robot_starts_from_zero_torque_within_the_rate(panda, paper5, na
 
 def test_the_torque_rate_limit_binds_is_counted_and_reaches_the_tuner(panda, named):
     run = Run(fresh(panda), named)
+    tuner = run.active.controller.tuner
+    pushed, push = [], tuner.push
+    tuner.push = lambda u_r, *a: pushed.append(u_r.copy()) or push(u_r, *a)
     run.cycle.on_reference(ReferenceSetpoint(1, run.q + 0.2, np.zeros(7), np.zeros(7)))
     previous = np.zeros(7)
     for _ in range(20):
@@ -217,8 +220,16 @@ def test_the_torque_rate_limit_binds_is_counted_and_reaches_the_tuner(panda, nam
     assert d.rate_limited == run.cycle.rate_limited == d.flag_counts["rate_limited"] > 0 and "rate_limited" in d.flags
     step = run.cycle.step
     assert "rate_limited" in step.diagnostics.flags
-    # the robust torque reported (and pushed to the tuner) is the part of the command applied
     np.testing.assert_array_equal(step.tau, cmd.tau)
+    # the robust torque reported is the part of the command applied; the tuner got the one commanded, kappa_eff z
+    # before the rate limit (eq. 29), and the bound is void on this cycle
+    ctl = run.active.controller
+    np.testing.assert_array_equal(pushed[-1], step.tau_robust_commanded)
+    assert np.abs(step.tau_robust_commanded - step.tau_robust).max() > 0.0
+    g = ctl.deployment.gains
+    z = g.q_diag * (ctl._p3 @ ctl._xi)  # B^T P xi of the last cycle, eq. 16
+    np.testing.assert_allclose(step.tau_robust_commanded, step.diagnostics.kappa_eff * z, rtol=1e-12)
+    assert "xi_bound_void" in step.diagnostics.flags and np.isnan(step.diagnostics.xi_bound)
 
 
 def test_streamed_setpoints_are_followed_and_hold_when_they_stop(paper5, named):

@@ -17,14 +17,14 @@ import scipy.linalg
 
 from shared.assembly import load_assembly
 from shared.bounds import ExactHull, make_bound
-from shared.control import ControlSettings, Reference, make_controller, make_deployment
+from shared.control import ControlSettings, Reference, _box_vertex, make_controller, make_deployment
 from shared.deployment import design_of
 from shared.dynamics import pinocchio_model
 from shared.errors import InputError
 from shared.library import FRICTION_MODELS, Uncertain, with_uncertainty
 from shared.library_loader import load_library
 from shared.messages import Diagnostics, decode, encode
-from shared.model import build_model
+from shared.model import build_model, friction_torque
 from shared.motion import SCENARIOS_ROOT
 
 LD = np.longdouble
@@ -366,3 +366,49 @@ def test_coupled_pole_within_the_cap_and_sampled_delayed_loop_stable_up_to_kappa
         fastest_decoupled = max(fastest_decoupled, np.abs(np.linalg.eigvals(A_dec)).max())
     if name == "panda":
         assert fastest_decoupled > 3.0 * g.omega_max
+
+
+def _applied_nominal(dep, q, qd, y):
+    """(tau_0 the robust controller applies, rho) at the measured state: the bound's regressor, the Coulomb
+    smoothing correction and its residual (RobustController._nominal)."""
+    tau0, rho = (a.copy() for a in dep.bound.nominal_and_rho(q, qd, y))
+    if dep.friction.coulomb.any():
+        corr, residual = dep.friction.correction(qd)
+        tau0, rho = tau0 + corr, rho + residual
+    return tau0, rho
+
+
+@pytest.mark.parametrize("name", ["paper-5", "panda"])
+def test_measurement_noise_within_k_sigma_is_enclosed_by_rho(name):
+    """The true robot at a vertex of the box, at the true q, qd, with y from the true errors, against the nominal
+    torque the controller applies from measurements k sigma off (signs drawn): the mismatch, y's noise included,
+    leaves the noise-free rho on some states and stays within rho with the noise term on all of them."""
+    model = _model(name)
+    settings = _scenario_settings(name)
+    dep, old = make_deployment(model, settings), make_deployment(model, replace(settings, rho_noise=False))
+    g, k = dep.gains, settings.velocity_noise_sigmas
+    lo, hi = model.limits.position_lower, model.limits.position_upper
+    rng = np.random.default_rng(7)
+    n, escapes = model.dof, 0
+    for _ in range(60):
+        inertial, armature = _box_vertex(model, rng)
+        friction = [np.where(rng.random(gr.params.box.lo.shape) < 0.5, gr.params.box.lo, gr.params.box.hi)
+                    for gr in model.friction]
+        pm = pinocchio_model(model, inertial, armature)
+        data = pm.createData()
+        q_t = rng.uniform(lo, hi)
+        qd_t = rng.uniform(-0.5, 0.5, n) * model.limits.velocity
+        q_d, qd_d, qdd_d = q_t + rng.normal(0, 0.01, n), qd_t + rng.normal(0, 0.05, n), rng.normal(0, 1, n)
+        ie = rng.normal(0, 1e-3, n)  # the controller's own integral of e
+        q_m = q_t + k * settings.sigma_q * rng.choice([-1.0, 1.0], n)
+        qd_m = qd_t + k * settings.sigma_qd * rng.choice([-1.0, 1.0], n)
+
+        def y(q, qd):
+            return qdd_d + g.kd * (qd_d - qd) + g.kp * (q_d - q) + g.ki * ie
+        true = pin.rnea(pm, data, q_t, qd_t, y(q_t, qd_t)) + friction_torque(model, qd_t, friction)
+        tau0, rho = _applied_nominal(dep, q_m, qd_m, y(q_m, qd_m))
+        _, rho_old = _applied_nominal(old, q_m, qd_m, y(q_m, qd_m))
+        w = np.abs(true - tau0)
+        assert np.all(w <= rho), (name, w - rho)
+        escapes += int(np.any(w > rho_old))
+    assert escapes > 0
