@@ -230,6 +230,18 @@ def recovery_time(result: SimulationResult) -> float | None:
     return float(back[0] / result.rate_hz) if back.size else None
 
 
+def _tuner_response(result: SimulationResult) -> dict:
+    """Fig. 12: at the tuner updates whose max PSD_m is above the band, how often kappa_C came down (the value
+    after the update below the one before), and how many such updates there were."""
+    if result.psd_band is None or not result.tuner_t.size:
+        return {"psd_above_band_updates": None, "kappa_down_when_psd_above_fraction": None}
+    k = np.minimum(np.round(result.tuner_t * result.rate_hz).astype(int), result.kappa_c.size - 2)
+    above = result.psd_max > result.psd_band[1]
+    down = result.kappa_c[k + 1] < result.kappa_c[k]
+    return {"psd_above_band_updates": int(above.sum()),
+            "kappa_down_when_psd_above_fraction": float(down[above].mean()) if above.any() else None}
+
+
 def metrics(result: SimulationResult) -> dict:
     """Tracking, torque and tuning figures of one run (errors use the true joint positions)."""
     norm, t = result.error_norm, result.t
@@ -260,6 +272,7 @@ def metrics(result: SimulationResult) -> dict:
         "psd_in_band_after_entry_fraction": None,
         "kappa_floor_x10_fraction": float(np.mean(result.kappa_c < 1.0 + result.rho10_norm))
         if result.rho10_norm is not None else None,
+        **_tuner_response(result),
         **xi_metrics(result),
         "realtime_factor": result.duration_s / result.wall_s if result.wall_s > 0 else math.inf,
     }

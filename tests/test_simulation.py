@@ -349,7 +349,7 @@ def test_cli_paper_writes_a_report_with_every_claim(tmp_path, capsys):
     assert "## The ultimate bound on ‖ξ‖ (docs/guarantee.md)" in report and "| paper-payload-disturbance | paper-5 |" in report
     for name in ("paper-payload-disturbance", "panda"):  # both PSD estimators side by side
         assert f"| {name} | paper |" in report and f"| {name} | welch |" in report
-    for number in range(1, 6):
+    for number in range(1, 7):
         assert f"\n| {number} | " in report
     assert "| delay 0 | delay 1 |" in report
     for name in ("paper-assemblies", "paper-payload-disturbance", "paper-alternative", "panda"):

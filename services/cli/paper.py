@@ -31,7 +31,8 @@ DELAYS = (0, 1)  # command delays in control periods: as the paper simulated, an
 CLEARLY_BELOW = 0.8  # at most this fraction of the baseline's value
 CLEARLY_ABOVE = 2.0  # at least this multiple of the proposed controller's value
 FEW_SECONDS = 5.0
-MOST_OF_THE_TIME = 0.5
+MOST_OF_THE_TIME = 0.5  # "most of the time": in more than half of the tuner updates after PSD_SETTLING_S
+NEVER = 0.01  # "never below": in at most 1 % of the cycles (kappa_C itself, before the floor of eq. 27)
 ESTIMATOR_SCENARIOS = ("paper-payload-disturbance", "panda")  # tuner_psd "paper" vs "welch"
 ESTIMATOR_TARGET = 0.8  # max PSD_m in the band in this share of the updates after it first enters
 # simulated seconds of the estimator runs where the scenario's own length never reaches the band: on the
@@ -86,14 +87,24 @@ def claim_tuning(records: list[dict], kappa_init: float) -> tuple[bool, str]:
     rob = _by(records)["robust"]
     rises = rob["kappa_max"] is not None and rob["kappa_max"] > kappa_init
     band = rob["psd_in_band_fraction"]
-    in_band = band is not None and band >= MOST_OF_THE_TIME
-    floor = rob["kappa_eff_min_margin"] is not None and rob["kappa_eff_min_margin"] >= 0.0
+    in_band = band is not None and band > MOST_OF_THE_TIME
+    below = rob["kappa_floor_active_fraction"]  # kappa_C < 1 + ||rho||: the floor of eq. 27 applied
+    floor = below is not None and below <= NEVER
     return rises and in_band and floor, (
         f"κ_C {kappa_init:g} → max {_fmt(rob['kappa_max'])}, final {_fmt(rob['kappa_final'])}"
         f" ({'rises' if rises else 'does NOT rise'}); max PSD_m in band in {_fmt(band)} of the tuner updates after"
-        f" {PSD_SETTLING_S:g} s (needs ≥ {MOST_OF_THE_TIME:g}); min of κ_eff − (1 + ‖ρ‖) = {_fmt(rob['kappa_eff_min_margin'])}"
-        f" ({'never below' if floor else 'BELOW'} the bound; the tuned κ_C itself was below it, so the floor applied,"
-        f" in {_fmt(rob['kappa_floor_active_fraction'])} of the cycles)")
+        f" {PSD_SETTLING_S:g} s (\"most of the time\": more than {MOST_OF_THE_TIME:g}); κ_C itself below 1 + ‖ρ‖ in"
+        f" {_fmt(below)} of the cycles (\"never\": at most {NEVER:g}; there the floor of eq. 27 applied, κ_eff − (1 +"
+        f" ‖ρ‖) ≥ {_fmt(rob['kappa_eff_min_margin'])} by construction)")
+
+
+def claim_panda_tuning(records: list[dict]) -> tuple[bool, str]:
+    rob = _by(records)["robust"]
+    above, down = rob["psd_above_band_updates"], rob["kappa_down_when_psd_above_fraction"]
+    holds = bool(above) and down is not None and down > MOST_OF_THE_TIME
+    return holds, (f"{_fmt(above)} tuner updates with max PSD_m above the band; κ_C came down after "
+                   f"{_fmt(down)} of them (needs some, and more than {MOST_OF_THE_TIME:g}: most of them); κ_C "
+                   f"{_fmt(rob['kappa_max'])} at most, {_fmt(rob['kappa_final'])} at the end")
 
 
 def claim_alternative(records: list[dict]) -> tuple[bool, str]:
@@ -132,6 +143,8 @@ def evaluate_claims(records: dict[str, list[dict]], kappa_init: dict[str, float]
         (4, "The classical robust controller commands clearly larger (high-frequency) torques (Fig. 10).",
          "paper-alternative", claim_alternative),
         (5, "Panda: robust beats ID-PID, notably on joints 6-7 (Fig. 11).", "panda", claim_panda),
+        (6, "Panda: κ_C comes down when the high-frequency power (max PSD_m) rises above the band (Fig. 12).",
+         "panda", claim_panda_tuning),
     ]
     claims = []
     for number, text, scenario, judge in specs:
