@@ -28,6 +28,7 @@ from shared.control import ControlSettings, Reference, make_controller, make_dep
 from shared.dynamics import pinocchio_model
 from shared.gains import inertia_eigenvalue_samples
 from shared.model import build_model, friction_torque
+from shared.simulation import load_scenario
 from shared.trajectory import sin_squared_within
 
 ASSEMBLIES = ("paper-1", "paper-2", "paper-3", "paper-4", "paper-5", "paper-6", "panda")
@@ -125,7 +126,8 @@ def _containment(assembly, model, bounds: dict, q, qd, y, seed: int, delta: floa
 def bench_assembly(name: str, steps: int, states: int, seed: int) -> dict:
     assembly = load_assembly(name)
     model = build_model(assembly)
-    settings = ControlSettings()
+    # the Panda at its scenario's settings (1 kHz, its torque-noise band): at the defaults it is refused
+    settings = load_scenario("panda").control if name == "panda" else ControlSettings()
     init_ns = []
     for _ in range(INIT_REPEATS):
         t0 = time.perf_counter_ns()
