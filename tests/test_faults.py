@@ -115,9 +115,11 @@ def test_plant_killed_then_restarted(stack, probe):
 
         restarted = time.perf_counter()
         stack.plant(robot, "realtime", name="plant-2")  # fetches the deployment from our queryable
-        recovered = wait_for(lambda: diags.last(lambda d: d.mode == "hold" and d.cycles > fault.cycles + 500),
-                             "control with the restarted plant")
-        assert recovered.deployment_id == "dep-f" and recovered.error_norm < 0.01
+        # back to holding within 0.01 rad: with the Panda's own torque-noise band (PANDA_BAND) its PID poles are at
+        # 2.1 rad/s, so this takes a few seconds, not the 500 cycles it took at the IMPROV band's 7.4 rad/s
+        recovered = wait_for(lambda: diags.last(lambda d: d.mode == "hold" and d.cycles > fault.cycles + 500
+                                                and d.error_norm < 0.01), "control with the restarted plant")
+        assert recovered.deployment_id == "dep-f"
         assert flags_raised(fault, recovered).get("state_recovered")
         assert _check_rate_limited(commands.timed(), "dep-f") > before.cycles
         # the command stream around the restart: the first commands ramp (no spike from the old posture)

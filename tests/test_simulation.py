@@ -358,7 +358,7 @@ def test_cli_paper_writes_a_report_with_every_claim(tmp_path, capsys):
     links = [line[line.index("(") + 1:-1] for line in report.splitlines() if line.startswith("![")]
     assert len(links) == 9 and all((tmp_path / link).is_file() for link in links)
     printed = capsys.readouterr().out
-    assert printed.count("claim ") == 10 and printed.count("(delay 1)") == 5
+    assert printed.count("claim ") == 12 and printed.count("(delay 1)") == 6
 
 
 def test_paper_claims_are_computed_from_the_metrics():
@@ -369,7 +369,8 @@ def test_paper_claims_are_computed_from_the_metrics():
                 "torque_highfreq_rms_nm": 1.0, "rms_error_before_disturbance_rad": 0.02,
                 "rms_error_after_disturbance_rad": 0.02, "recovery_time_s": 1.0, "kappa_max": 80.0,
                 "kappa_final": 70.0, "psd_in_band_fraction": 0.8, "kappa_eff_min_margin": 0.5,
-                "kappa_floor_active_fraction": 0.0, "rate_limited_fraction": 0.0}
+                "kappa_floor_active_fraction": 0.0, "rate_limited_fraction": 0.0, "psd_above_band_updates": 4,
+                "kappa_down_when_psd_above_fraction": 0.75}
         return {"assembly": assembly, "controller": controller, **base, **m}
 
     good = {
@@ -383,15 +384,23 @@ def test_paper_claims_are_computed_from_the_metrics():
                   rec("panda", "id_pid")],
     }
     kappa = {"paper-payload-disturbance": 40.0}
-    assert [c.holds for c in evaluate_claims(good, kappa)] == [True] * 5
+    assert [c.holds for c in evaluate_claims(good, kappa)] == [True] * 6
     bad = json.loads(json.dumps(good))
     bad["paper-assemblies"][6]["rms_error_rad"] = 0.03  # paper-4 robust worse
     bad["paper-payload-disturbance"][0]["recovery_time_s"] = 7.0
     bad["paper-payload-disturbance"][0]["psd_in_band_fraction"] = 0.3
     bad["paper-alternative"][1]["torque_highfreq_rms_nm"] = 1.5
     bad["panda"][0]["rms_error_per_joint_rad"][6] = 0.009
+    bad["panda"][0]["kappa_down_when_psd_above_fraction"] = 0.5  # not more than half
     claims = evaluate_claims(bad, kappa)
-    assert [c.holds for c in claims] == [False] * 5
+    assert [c.holds for c in claims] == [False] * 6
+    # claim 3 on kappa_C itself: below 1 + ||rho|| in more than 1 % of the cycles fails it
+    floor = json.loads(json.dumps(good))
+    floor["paper-payload-disturbance"][0]["kappa_floor_active_fraction"] = 0.02
+    assert [c.holds for c in evaluate_claims(floor, kappa)][2] is False
+    never = json.loads(json.dumps(good))
+    never["panda"][0]["psd_above_band_updates"], never["panda"][0]["kappa_down_when_psd_above_fraction"] = 0, None
+    assert evaluate_claims(never, kappa)[5].holds is False  # the power never rose above the band: not shown
     assert "paper-4" in claims[0].evidence and "NOT below" in claims[0].evidence
     missing = evaluate_claims({k: v for k, v in good.items() if k != "panda"}, kappa)
-    assert missing[4].holds is None and [c.holds for c in missing[:4]] == [True] * 4
+    assert missing[4].holds is None and missing[5].holds is None and [c.holds for c in missing[:4]] == [True] * 4
