@@ -376,4 +376,9 @@ def test_dry_run_answers_the_whole_design_and_deploys_nothing(api, capsys):
     assert main(["deploy", str(ROOT / "deploy" / "assemblies" / "paper-2.json"), "--api", api["url"], "--dry-run"]) == 0
     printed = capsys.readouterr().out
     assert printed.startswith("dry run (nothing deployed)") and "coupling mu" in printed and "gain margin" in printed
+    # the Panda without --settings: its scenario's torque-noise band (at the defaults' IMPROV band: refused)
+    assert main(["deploy", "panda", "--api", api["url"], "--dry-run", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["summary"]["guarantee"]["sampled"]["stable"]
+    bare = json.loads((ROOT / "deploy" / "assemblies" / "panda.json").read_text())
+    assert httpx.post(f"{api['url']}/assemblies", json={**bare, "dry_run": True}, timeout=60).status_code == 422
     assert httpx.get(f"{api['url']}/deployments").json() == before and rows(api["db"]) == stored

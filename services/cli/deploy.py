@@ -17,6 +17,7 @@ import httpx
 from services.config_api.auth import auth_headers
 from shared.assembly import resolve_assembly
 from shared.errors import InputError
+from shared.motion import list_scenarios, resolve_scenario
 
 DEFAULT_API = "http://127.0.0.1:8000"
 FINAL = ("active", "failed", "superseded")
@@ -37,6 +38,18 @@ def read_json(path: Path, flag: str) -> dict:
     if not isinstance(data, dict):
         raise InputError(flag, f"{path.name} must hold a JSON object")
     return data
+
+
+def scenario_band(body: dict) -> dict:
+    """The torque-noise band (sigma_u_min, sigma_u_max) of the first shipped scenario that runs the assembly
+    named in ``body``, {} if none does: the Panda's is not the defaults' IMPROV band, at which its design is
+    refused (docs/guarantee.md)."""
+    for name in list_scenarios():
+        data = json.loads(resolve_scenario(name).read_text())
+        if body.get("name") in data.get("assemblies", []):
+            control = data.get("control", {})
+            return {k: control[k] for k in ("sigma_u_min", "sigma_u_max") if k in control}
+    return {}
 
 
 def deploy_and_wait(api: str, body: dict, timeout_s: float, requested_by: str,
@@ -125,7 +138,9 @@ def add_parser(subparsers) -> None:
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("assembly", metavar="FILE", help="assembly JSON file, or a shipped name (paper-5, panda)")
     p.add_argument("--api", default=DEFAULT_API, help=f"config_api URL (default {DEFAULT_API})")
-    p.add_argument("--settings", type=Path, metavar="JSON", help="control settings overrides (ControlSettings fields)")
+    p.add_argument("--settings", type=Path, metavar="JSON", help="control settings overrides (ControlSettings fields; "
+                                                                 "default: the torque-noise band of the shipped "
+                                                                 "scenario that runs the assembly, if any)")
     p.add_argument("--plant", type=Path, metavar="JSON", help="simulated-plant overrides (PlantSpec fields)")
     p.add_argument("--timeout", type=float, default=60.0, metavar="S", help="how long to wait for it (default 60)")
     p.add_argument("--json", action="store_true", help="print the deployment record as JSON")
@@ -138,6 +153,8 @@ def run(args: argparse.Namespace) -> int:
     body = read_json(resolve_assembly(args.assembly), "assembly")
     if args.settings is not None:
         body["settings"] = read_json(args.settings, "--settings")
+    elif "settings" not in body and (band := scenario_band(body)):
+        body["settings"] = band
     if args.plant is not None:
         body["plant"] = read_json(args.plant, "--plant")
     requested_by = f"mrrctl deploy ({getpass.getuser()}@{socket.gethostname()})"

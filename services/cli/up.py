@@ -27,7 +27,7 @@ from shared.assembly import resolve_assembly
 from shared.errors import InputError
 from shared.keys import check_robot_name
 
-from .deploy import DeployFailed, deploy_and_wait, describe, read_json
+from .deploy import DeployFailed, deploy_and_wait, describe, read_json, scenario_band
 
 COMPOSE_FILE = Path(__file__).resolve().parents[2] / "deploy" / "compose.yaml"
 DEFAULT_ASSEMBLY = "paper-5"
@@ -104,6 +104,8 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < args.port < 65536:
         raise InputError("--port", f"{args.port} is not a TCP port")
     body = None if args.assembly == "none" else read_json(resolve_assembly(args.assembly), "--assembly")
+    if body is not None and "settings" not in body and (band := scenario_band(body)):
+        body["settings"] = band  # the Panda's own torque-noise band (refused at the defaults' IMPROV band)
     token_note = api_token()
     services = stack_services(args.robot, "lockstep" if args.lockstep else "realtime", args.port, args.db,
                               args.compose, args.co_located)
