@@ -81,8 +81,8 @@ def _check_valid(msg, dof) -> None:
         if isinstance(value, np.ndarray):
             assert value.dtype == float and value.ndim == 1 and np.isfinite(value).all(), name
             lengths.add(value.size)
-        elif isinstance(value, float):
-            assert math.isfinite(value), name
+        elif isinstance(value, float):  # Diagnostics.xi_bound: left out on the wire is a void bound, NaN
+            assert math.isfinite(value) or (name == "xi_bound" and math.isnan(value)), name
     assert len(lengths) <= 1
     if dof is not None and lengths:
         assert lengths == {dof}
