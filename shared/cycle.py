@@ -129,7 +129,7 @@ class ControlCycle:
         self._state_fault = False  # the watchdog fired; the next valid state recovers
         self._watch_paused = False  # a deployment for another robot is being built (the plant reloads)
         self._fault_resume: TrajectoryRequest | None = None  # what runs again after the recovery
-        self.motions: list[list[str]] = []  # [id, status, reason] of the latest requests with an id
+        self.motions: list[dict[str, str]] = []  # what became of the latest requests with an id
         self._restart(None, 1)
 
     def _restart(self, resume: TrajectoryRequest | None, stream_timeout_cycles: int) -> None:
@@ -232,8 +232,8 @@ class ControlCycle:
         """What became of ``request`` (one with an id), for the diagnostics' ``motions``."""
         if request is None or not request.id:
             return
-        self.motions = [m for m in self.motions if m[0] != request.id][-(MAX_MOTIONS - 1):]
-        self.motions.append([request.id, status, reason])
+        self.motions = [m for m in self.motions if m["id"] != request.id][-(MAX_MOTIONS - 1):]
+        self.motions.append({"id": request.id, "status": status, "reason": reason})
 
     def follow(self, trajectory: Trajectory) -> None:
         """Follow ``trajectory`` from the next state on (its time 0 at that state's time)."""
@@ -446,4 +446,4 @@ class ControlCycle:
             dof=active.model.dof if active else 0,
             q=q if len(q) == len(q_d) else [], q_d=q_d if len(q) == len(q_d) else [],
             rate_limited=self.rate_limited, xi_bound=d.xi_bound if d else 0.0, flag_counts=counts,
-            motions=[list(m) for m in self.motions])
+            motions=[dict(m) for m in self.motions])

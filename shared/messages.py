@@ -96,18 +96,20 @@ class Diagnostics:
     q: list[float]  # measured, last cycle ([] while idle)
     q_d: list[float]  # desired, last cycle
     rate_limited: int = 0  # cycles whose command the torque-rate limit changed (optional on the wire)
-    xi_bound: float = 0.0  # eq. 22 at the last cycle: the ultimate bound on ||xi|| (optional on the wire)
+    # the ultimate bound on ||xi|| at the last cycle (docs/guarantee.md); NaN where its premise failed there,
+    # sent by leaving the field out (optional on the wire: a v1 reader takes 0.0, this one NaN)
+    xi_bound: float = 0.0
     # how often each flag was raised since the controller started (optional on the wire: {}); ``flags`` lists
     # those raised since its previous sample, so a lost sample loses them there but not here (``flags_raised``)
     flag_counts: dict[str, int] = field(default_factory=dict)
-    # the latest motion requests that carried an id, oldest first: [id, status, reason] (MOTION_STATUSES;
-    # optional on the wire: [])
-    motions: list[list[str]] = field(default_factory=list)
+    # the latest motion requests that carried an id, oldest first: {"id", "status" (MOTION_STATUSES), "reason"}
+    # (optional on the wire: [])
+    motions: list[dict[str, str]] = field(default_factory=list)
 
 
 def motion_outcome(msg: Diagnostics, request_id: str) -> tuple[str, str] | None:
     """(status, reason) of the motion request ``request_id`` as ``msg`` reports it, or None."""
-    return next(((status, reason) for rid, status, reason in reversed(msg.motions) if rid == request_id), None)
+    return next(((m["status"], m["reason"]) for m in reversed(msg.motions) if m["id"] == request_id), None)
 
 
 def flags_raised(before: Diagnostics | None, after: Diagnostics) -> dict[str, int]:
@@ -280,17 +282,17 @@ def _defaulted(check, default):
 MAX_MOTIONS = 8  # motion requests a Diagnostics message reports
 
 
-def _motions(v, path) -> list[list[str]]:
+def _motions(v, path) -> list[dict[str, str]]:
     if type(v) is not list or len(v) > MAX_MOTIONS:
-        raise _Bad(path, f"must be a list of at most {MAX_MOTIONS} [id, status, reason] entries")
+        raise _Bad(path, f"must be a list of at most {MAX_MOTIONS} motion reports")
     out = []
     for k, entry in enumerate(v):
-        if type(entry) is not list or len(entry) != 3:
-            raise _Bad(f"{path}[{k}]", "must be an [id, status, reason] list")
-        rid, status, reason = (_str(x, f"{path}[{k}][{j}]") for j, x in enumerate(entry))
-        if status not in MOTION_STATUSES:
-            raise _Bad(f"{path}[{k}][1]", f"{status!r} is not one of {list(MOTION_STATUSES)}")
-        out.append([rid, status, reason])
+        if type(entry) is not dict or set(entry) != {"id", "status", "reason"}:
+            raise _Bad(f"{path}[{k}]", "must be a map of id, status and reason")
+        report = {name: _str(entry[name], f"{path}[{k}].{name}") for name in ("id", "status", "reason")}
+        if report["status"] not in MOTION_STATUSES:
+            raise _Bad(f"{path}[{k}].status", f"{report['status']!r} is not one of {list(MOTION_STATUSES)}")
+        out.append(report)
     return out
 
 
@@ -390,7 +392,7 @@ _SPECS = {
         ("rho_norm", _float), ("psd_max", _optional(_float)), ("error_norm", _float), ("loop_us_p50", _float),
         ("loop_us_p99", _float), ("missed_deadlines", _count), ("cycles", _count), ("dropped", _counts),
         ("flags", _strings), ("dof", _joint_count), ("q", _joint_values), ("q_d", _joint_values),
-        ("rate_limited", _defaulted(_count, 0)), ("xi_bound", _defaulted(_float, 0.0)),
+        ("rate_limited", _defaulted(_count, 0)), ("xi_bound", _defaulted(_float, math.nan)),
         ("flag_counts", _defaulted(_counts, dict)), ("motions", _defaulted(_motions, list))), ("q", "q_d"),
         check=_check_diagnostics),
     ResumeRequest: _Spec("resume_request", (("reason", _defaulted(_str, "")),), ()),
@@ -423,12 +425,21 @@ def _plain(value):
     raise TypeError(f"cannot encode {type(value).__name__}")
 
 
+def _absent_is_void(check) -> bool:
+    """Whether an absent field reads as NaN (a void number: Diagnostics.xi_bound)."""
+    default = getattr(check, "default", None)
+    return type(default) is float and default != default
+
+
 def encode(msg) -> bytes:
     """The msgpack bytes of a message dataclass."""
     spec = _spec(type(msg))
     data = {"v": VERSION, "type": spec.type}
-    for name, _ in spec.fields:
-        data[name] = getattr(msg, name)
+    for name, check in spec.fields:
+        value = getattr(msg, name)
+        if type(value) is float and value != value and _absent_is_void(check):
+            continue  # void (NaN): left out, the reader's default
+        data[name] = value
     payload = msgpack.packb(data, default=_plain, use_bin_type=True)
     if len(payload) > spec.max_bytes:
         raise InputError(f"message {spec.type}", f"encoded size {len(payload)} bytes exceeds the "

@@ -25,7 +25,7 @@ from .deployment import DeploymentSpec, local_spec
 from .errors import InputError
 from .keys import robot_keys
 from .live_view import LiveView, Payload, ViewChannel
-from .messages import MODES, PLANT_STATUSES, Diagnostics, JointState, Topology, TorqueCommand
+from .messages import MODES, MOTION_STATUSES, PLANT_STATUSES, Diagnostics, JointState, Topology, TorqueCommand
 from .plant import Plant
 from .simulation import Scenario, SimulationResult
 
@@ -57,18 +57,23 @@ SCHEMAS = {
         "error_norm": _NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
         "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT},
         "flags": {"type": "array", "items": _STRING}, "dof": {"type": "integer", "minimum": 1},
-        "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT, "xi_bound": _NUMBER,
+        "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT,
+        "xi_bound": {"type": ["number", "null"], "description": "null: void on the last cycle (its premise failed)"},
         "flag_counts": {"type": "object", "additionalProperties": _COUNT},
-        "motions": {"type": "array", "items": {"type": "array", "items": _STRING, "minItems": 3, "maxItems": 3}}}),
+        "motions": {"type": "array", "items": {"type": "object", "properties": {
+            "id": _STRING, "status": {"type": "string", "enum": list(MOTION_STATUSES)}, "reason": _STRING},
+            "required": ["id", "status", "reason"], "additionalProperties": False}}}),
 }
 _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnostics"}
 
 
 def message_json(msg) -> bytes:
     """A bus message as a compact JSON object (arrays as lists); InputError if a number is not finite."""
-    obj = {}
+    obj, properties = {}, SCHEMAS[type(msg)]["properties"]
     for f in fields(msg):
         value = getattr(msg, f.name)
+        if isinstance(value, float) and math.isnan(value) and "null" in properties[f.name].get("type", ()):
+            value = None  # a void number (xi_bound) where the schema has null for it
         obj[f.name] = value.tolist() if isinstance(value, np.ndarray) else value
     try:
         return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()

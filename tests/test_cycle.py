@@ -13,6 +13,7 @@ from shared.messages import (MAX_MOTIONS, DeploymentMsg, JointState, ReferenceSe
                              flags_raised, motion_outcome)
 from shared.motion import named_trajectory, scenario_trajectories
 from shared.trajectory import rest_configuration
+from stacks import PANDA_BAND
 
 FAST = {"mc_samples": 50, "watchdog_periods": 10}
 
@@ -38,7 +39,7 @@ def paper5():
 
 @pytest.fixture(scope="module")
 def panda():
-    return ready(message("panda", "pa", rate_hz=1000.0))
+    return ready(message("panda", "pa", rate_hz=1000.0, **PANDA_BAND))
 
 
 class Run:
@@ -183,7 +184,7 @@ def test_a_same_robot_redeploy_serves_the_new_id_at_once_and_switches_bumplessly
     run.cycle.on_reference(ReferenceSetpoint(1, run.q + 0.05, np.zeros(7), np.zeros(7)))
     for _ in range(5):
         last = run.cycle_once()
-    new = message("panda", "pa2", rate_hz=1000.0)
+    new = message("panda", "pa2", rate_hz=1000.0, **PANDA_BAND)
     assert run.cycle.announce(new)
     assert run.cycle_once(deployment_id="pa2") is not None  # relabelled states are served before the switch
     last = run.cycle.last_command
@@ -206,6 +207,9 @@ def test_another_robot_starts_from_zero_torque_within_the_rate(panda, paper5, na
 
 def test_the_torque_rate_limit_binds_is_counted_and_reaches_the_tuner(panda, named):
     run = Run(fresh(panda), named)
+    tuner = run.active.controller.tuner
+    pushed, push = [], tuner.push
+    tuner.push = lambda u_r, *a: pushed.append(u_r.copy()) or push(u_r, *a)
     run.cycle.on_reference(ReferenceSetpoint(1, run.q + 0.2, np.zeros(7), np.zeros(7)))
     previous = np.zeros(7)
     for _ in range(20):
@@ -217,8 +221,16 @@ def test_the_torque_rate_limit_binds_is_counted_and_reaches_the_tuner(panda, nam
     assert d.rate_limited == run.cycle.rate_limited == d.flag_counts["rate_limited"] > 0 and "rate_limited" in d.flags
     step = run.cycle.step
     assert "rate_limited" in step.diagnostics.flags
-    # the robust torque reported (and pushed to the tuner) is the part of the command applied
     np.testing.assert_array_equal(step.tau, cmd.tau)
+    # the robust torque reported is the part of the command applied; the tuner got the one commanded, kappa_eff z
+    # before the rate limit (eq. 29), and the bound is void on this cycle
+    ctl = run.active.controller
+    np.testing.assert_array_equal(pushed[-1], step.tau_robust_commanded)
+    assert np.abs(step.tau_robust_commanded - step.tau_robust).max() > 0.0
+    g = ctl.deployment.gains
+    z = g.q_diag * (ctl._p3 @ ctl._xi)  # B^T P xi of the last cycle, eq. 16
+    np.testing.assert_allclose(step.tau_robust_commanded, step.diagnostics.kappa_eff * z, rtol=1e-12)
+    assert "xi_bound_void" in step.diagnostics.flags and np.isnan(step.diagnostics.xi_bound)
 
 
 def test_streamed_setpoints_are_followed_and_hold_when_they_stop(paper5, named):
@@ -292,7 +304,7 @@ def test_a_waiting_request_is_superseded_by_a_later_one_or_a_new_deployment(pape
     assert run.cycle.mode == "hold"
     for k in range(12):  # the diagnostics report the latest few only
         run.cycle.on_trajectory(TrajectoryRequest("hold", id=f"h{k}"))
-    assert [m[0] for m in run.cycle.diagnostics().motions] == [f"h{k}" for k in range(12 - MAX_MOTIONS, 12)]
+    assert [m["id"] for m in run.cycle.diagnostics().motions] == [f"h{k}" for k in range(12 - MAX_MOTIONS, 12)]
 
 
 def test_an_exception_in_the_cycle_faults_until_the_next_deployment(paper5, named):

@@ -123,7 +123,7 @@ def test_a_motion_requested_before_the_first_state_starts_at_that_state(tmp_path
         assert answer.json()["detail"] == {"where": "controller", "reason": "the motion did not start within 1 s: "
                                            "waiting for the first state"}
         waiting = first(diagnostics, lambda d: d.motions, 30.0)
-        request_id = waiting.motions[-1][0]
+        request_id = waiting.motions[-1]["id"]
         assert motion_outcome(waiting, request_id) == ("waiting", "waiting for the first state")
         assert "trajectory_refused" not in waiting.flag_counts and waiting.mode == "hold"
 
