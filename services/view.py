@@ -25,8 +25,8 @@ from services.compose import ServiceSpec, load_compose
 from shared.deployment import deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.live_view import CHANNELS, JOINT_COMMANDS, JOINT_STATES, ROBOT_DESCRIPTION, LiveView, Payload, \
-    ViewChannel
+from shared.live_view import CHANNELS, JOINT_COMMANDS, JOINT_STATES, ROBOT_DESCRIPTION, ROBOT_SHAPES, LiveView, \
+    Payload, ViewChannel
 from shared.messages import DeploymentMsg, Diagnostics, JointState, Topology, TorqueCommand, decode
 
 DEFAULT_PORT = 8765
@@ -49,7 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 class ViewServer:
     """The Foxglove server of one robot's live view: bus messages in (Zenoh callbacks), channel
-    messages out. A client that subscribes to the description gets the current one again."""
+    messages out. A client that subscribes to the description or the shapes gets the current ones again."""
 
     def __init__(self, robot: str, host: str, port: int, zenoh_config: str | None = None, api: str = DEFAULT_API):
         if not 0 <= port < 65536:
@@ -83,7 +83,7 @@ class ViewServer:
 
     # --- the Foxglove server's listener ------------------------------------------------------
     def on_subscribe(self, client, channel) -> None:
-        if channel.topic == ROBOT_DESCRIPTION.topic:
+        if channel.topic in (ROBOT_DESCRIPTION.topic, ROBOT_SHAPES.topic):
             self._resend.set()  # sent by the loop thread, once this subscription is in place
 
     def on_get_parameters(self, client, param_names: list[str], request_id: str | None = None) -> list[Parameter]:
@@ -149,7 +149,7 @@ class ViewServer:
                     print(f"mrrctl view: {e}", file=sys.stderr, flush=True)
 
     def run(self, stop: threading.Event) -> None:
-        """Take deployments and resend the description on request, until ``stop``."""
+        """Take deployments and resend the description and shapes on request, until ``stop``."""
         threading.Thread(target=self._poll_topology, args=(stop,), name="view-topology", daemon=True).start()
         while not stop.is_set():
             data = self._deployments.take(0.1)
@@ -159,7 +159,7 @@ class ViewServer:
                 self._resend.clear()
                 with self._lock:
                     if self.view.active is not None:
-                        self._log([self.view.description(time.time())])
+                        self._log(self.view.robot(time.time()))
 
     def close(self) -> None:
         close_session(self.session, *self._entities)

@@ -4,13 +4,16 @@ bus messages in, channel payloads out. Pure: no server, no file, time passed in.
 Channels (``CHANNELS``): ``/joint_states`` and ``/joint_commands`` (JSON), ``/tf``
 (foxglove.FrameTransforms, protobuf: the links' transforms from Pinocchio's forward kinematics, one
 per URDF joint, parent link -> child link), ``/robot_description`` (the active deployment's URDF as
-``{"data": urdf}``, schema std_msgs/String as Foxglove's URDF layer reads a topic) and
-``/diagnostics`` (JSON, plot-ready: per-joint tracking error, kappa_C, kappa_eff, 1 + ||rho||,
-max PSD_m and its band, loop latency, drops, mode, rate-limited cycles) and ``/topology`` (JSON: the
-chain the plant detects, what config_api made of it, the one pending acceptance, the policy and the
-malformed topologies dropped; config_api's part from its GET /topology). The state-rate channels
-are thinned to ``rate_hz`` (log time); the description is sent on each deployment. ``layout()`` is
-the Foxglove layout of these channels, shipped as deploy/foxglove/mrrctl.json.
+``{"data": urdf}``, schema std_msgs/String as the apps' URDF layer reads a topic), ``/robot_shapes``
+(foxglove.SceneUpdate: the same robot as capsules between the joint frames, in the links' frames, for
+an app without a URDF layer), ``/diagnostics`` (JSON, plot-ready: per-joint tracking error, kappa_C,
+kappa_eff, 1 + ||rho||, max PSD_m and its band, loop latency, drops, mode, rate-limited cycles) and
+``/topology`` (JSON: the chain the plant detects, what config_api made of it, the one pending
+acceptance, the policy and the malformed topologies dropped; config_api's part from its GET
+/topology). A JSON field with no value is left out (the apps parse no ``null`` type: shared/app_schema.py).
+The state-rate channels are thinned to ``rate_hz`` (log time); the description and the shapes are
+sent on each deployment. ``layout()`` is the layout of these channels (deploy/foxglove/, written by
+``python -m services.layouts``).
 """
 from __future__ import annotations
 
@@ -22,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import foxglove.layouts as fl
 import pinocchio as pin
-from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
+from foxglove.messages import Color, CylinderPrimitive, FrameTransform, FrameTransforms, Pose, Quaternion, \
+    SceneEntity, SceneEntityDeletion, SceneEntityDeletionType, SceneUpdate, SpherePrimitive, Timestamp, Vector3
 
 from .deployment import DeploymentSpec
 from .dynamics import pinocchio_model
@@ -35,7 +39,9 @@ from .urdf import BASE_LINK, WORLD_LINK, urdf_string
 VIEW_RATE_HZ = 50.0  # joint states, transforms and commands at most this often (the bus carries 500 Hz)
 JOINT_RADIUS_M = 0.04  # the primitive shapes of the description: a cylinder per joint axis,
 SEGMENT_RADIUS_M = 0.025  # and one from each link's origin to the next joint (the modules ship no meshes)
+CAPSULE_RADIUS_M = 0.05  # /robot_shapes: a capsule around each segment, translucent over the URDF
 _JOINT_COLOUR, _SEGMENT_COLOUR = "0.95 0.55 0.1 1", "0.55 0.6 0.7 1"
+_CAPSULE_COLOUR = Color(r=0.2, g=0.6, b=0.95, a=0.35)
 
 
 @dataclass(frozen=True)
@@ -60,45 +66,53 @@ class Payload:
 
 _NUMBER, _NUMBERS, _COUNT = {"type": "number"}, {"type": "array", "items": {"type": "number"}}, \
     {"type": "integer", "minimum": 0}
-_STRING, _OPTIONAL_NUMBER = {"type": "string"}, {"type": ["number", "null"]}
-_NAMES = {"type": "array", "items": {"type": "string"}}
+_STRING, _NAMES = {"type": "string"}, {"type": "array", "items": {"type": "string"}}
 
 
-def _json_channel(topic: str, title: str, description: str, properties: dict) -> ViewChannel:
+def _json_channel(topic: str, title: str, description: str, properties: dict, optional: tuple = ()) -> ViewChannel:
+    """A JSON channel whose messages hold every field of ``properties`` but those of ``optional``
+    (left out when they have no value)."""
     schema = {"title": title, "description": description, "type": "object", "properties": properties,
-              "required": list(properties), "additionalProperties": False}
+              "required": [name for name in properties if name not in optional], "additionalProperties": False}
     return ViewChannel(topic, "json", title, "jsonschema", json.dumps(schema).encode())
 
 
-_TF = FrameTransforms.get_schema()
+def _protobuf_channel(topic: str, message) -> ViewChannel:
+    schema = message.get_schema()
+    return ViewChannel(topic, "protobuf", schema.name, schema.encoding, bytes(schema.data))
+
+
 JOINT_STATES = _json_channel("/joint_states", "mrrctl.view.JointStates", "measured joint state (rad, rad/s)", {
     "seq": _COUNT, "time": _NUMBER, "deployment_id": _STRING, "status": {"type": "string", "enum": list(PLANT_STATUSES)},
     "name": _NAMES, "position": _NUMBERS, "velocity": _NUMBERS})
 JOINT_COMMANDS = _json_channel("/joint_commands", "mrrctl.view.JointCommands", "commanded joint torques (N m)", {
     "seq": _COUNT, "deployment_id": _STRING, "name": _NAMES, "effort": _NUMBERS})
-TRANSFORMS = ViewChannel("/tf", "protobuf", _TF.name, _TF.encoding, bytes(_TF.data))
+TRANSFORMS = _protobuf_channel("/tf", FrameTransforms)
 ROBOT_DESCRIPTION = _json_channel("/robot_description", "std_msgs/String", "the active deployment's URDF",
                                   {"data": _STRING})
+ROBOT_SHAPES = _protobuf_channel("/robot_shapes", SceneUpdate)
 DIAGNOSTICS = _json_channel("/diagnostics", "mrrctl.view.Diagnostics", "the controller's diagnostics, plot-ready", {
     "time": _NUMBER, "deployment_id": _STRING, "mode": {"type": "string", "enum": list(MODES)},
     "error_norm": _NUMBER, "joint_error": _NUMBERS, "kappa_c": _NUMBER, "kappa_eff": _NUMBER, "rho_norm": _NUMBER,
-    "one_plus_rho_norm": _NUMBER, "psd_max": _OPTIONAL_NUMBER, "psd_band_min": _OPTIONAL_NUMBER,
-    "psd_band_max": _OPTIONAL_NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
-    "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT}, "dropped_total": _COUNT,
-    "rate_limited": _COUNT, "flags": _NAMES, "flag_counts": {"type": "object", "additionalProperties": _COUNT}})
-_OPTIONAL_STRING, _OPTIONAL_COUNT = {"type": ["string", "null"]}, {"type": ["integer", "null"], "minimum": 0}
+    "one_plus_rho_norm": _NUMBER, "psd_max": _NUMBER, "psd_band_min": _NUMBER, "psd_band_max": _NUMBER,
+    "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT, "cycles": _COUNT,
+    "dropped": {"type": "object", "additionalProperties": _COUNT}, "dropped_total": _COUNT, "rate_limited": _COUNT,
+    "flags": _NAMES, "flag_counts": {"type": "object", "additionalProperties": _COUNT}},
+    optional=("psd_max", "psd_band_min", "psd_band_max"))  # no PSD yet; no band (not the robust controller)
 TOPOLOGY = _json_channel("/topology", "mrrctl.view.Topology", "the chain the plant detects (seq 0: none yet), "
-                         "what config_api made of it, the one pending acceptance and the policy (null: config_api "
-                         "not reachable)", {
+                         "what config_api made of it, the one pending acceptance and the policy (left out: "
+                         "config_api has not seen the chain, has none pending, is not reachable)", {
     "seq": _COUNT, "detected": _NUMBER, "library": _STRING, "modules": _NAMES, "source": _STRING,
-    "status": _OPTIONAL_STRING, "reason": _OPTIONAL_STRING, "pending_seq": _OPTIONAL_COUNT, "pending_modules": _NAMES,
-    "policy": _OPTIONAL_STRING, "dropped_total": _OPTIONAL_COUNT})
-CHANNELS = (JOINT_STATES, JOINT_COMMANDS, TRANSFORMS, ROBOT_DESCRIPTION, DIAGNOSTICS, TOPOLOGY)
+    "status": _STRING, "reason": _STRING, "pending_seq": _COUNT, "pending_modules": _NAMES, "policy": _STRING,
+    "dropped_total": _COUNT}, optional=("status", "reason", "pending_seq", "policy", "dropped_total"))
+CHANNELS = (JOINT_STATES, JOINT_COMMANDS, TRANSFORMS, ROBOT_DESCRIPTION, ROBOT_SHAPES, DIAGNOSTICS, TOPOLOGY)
 
 
-def _json(obj: dict, where: str) -> bytes:
+def compact_json(obj: dict, where: str) -> bytes:
+    """A message as compact JSON, its fields of no value (None) left out."""
     try:
-        return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
+        return json.dumps({k: v for k, v in obj.items() if v is not None}, allow_nan=False,
+                          separators=(",", ":")).encode()
     except ValueError:
         raise InputError(where, "a number is not finite (JSON has no NaN)") from None
 
@@ -115,34 +129,68 @@ def _visual(link: ET.Element, geometry: str, size: dict, T: np.ndarray, rgba: st
                   "color", rgba=rgba)
 
 
-def _segment(link: ET.Element, to: np.ndarray) -> None:
-    """A cylinder from the link's origin to the point ``to`` (the next joint, in the link frame)."""
-    length = float(np.linalg.norm(to))
-    if length < 1e-6:
-        return
-    z = to / length
-    x = np.cross([0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
-    T[:3, 3] = to / 2
-    _visual(link, "cylinder", {"radius": SEGMENT_RADIUS_M, "length": length}, T, _SEGMENT_COLOUR)
+def _segments(model: RobotModel, root: ET.Element) -> list[tuple[str, np.ndarray, float]]:
+    """Each link's segment from its origin to the next joint (the tool, for the last link) of the
+    URDF ``root``: (link, pose of its centre in the link frame with z along it, length); none of zero length."""
+    links = [BASE_LINK] + [j.find("child").get("link") for j in root.iter("joint") if j.get("type") == "revolute"]
+    ends = [p[:3, 3] for p in model.placements] + [model.tool_placement[:3, 3]]
+    segments = []
+    for link, to in zip(links, ends):
+        to = np.asarray(to, dtype=float)
+        length = float(np.linalg.norm(to))
+        if length < 1e-6:
+            continue
+        z = to / length
+        x = np.cross([0.0, 1.0, 0.0] if abs(z[1]) < 0.9 else [1.0, 0.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+        T[:3, 3] = to / 2
+        segments.append((link, T, length))
+    return segments
 
 
 def robot_description(model: RobotModel) -> str:
     """The URDF of shared.urdf with a primitive visual per link: a cylinder on each joint axis and
-    one from each link's origin to the next joint (the tool, for the last link)."""
+    one along each segment (``_segments``)."""
     root = ET.fromstring(urdf_string(model))
     links = {el.get("name"): el for el in root.iter("link")}
-    children = [j.find("child").get("link") for j in root.iter("joint") if j.get("type") == "revolute"]
-    nexts = [p[:3, 3] for p in model.placements[1:]] + [model.tool_placement[:3, 3]]
-    _segment(links[BASE_LINK], model.placements[0][:3, 3])
-    for child, to in zip(children, nexts):
-        _visual(links[child], "cylinder", {"radius": JOINT_RADIUS_M, "length": 2 * JOINT_RADIUS_M}, np.eye(4),
-                _JOINT_COLOUR)
-        _segment(links[child], np.asarray(to, dtype=float))
+    for joint in root.iter("joint"):
+        if joint.get("type") == "revolute":
+            _visual(links[joint.find("child").get("link")], "cylinder",
+                    {"radius": JOINT_RADIUS_M, "length": 2 * JOINT_RADIUS_M}, np.eye(4), _JOINT_COLOUR)
+    for link, T, length in _segments(model, root):
+        _visual(links[link], "cylinder", {"radius": SEGMENT_RADIUS_M, "length": length}, T, _SEGMENT_COLOUR)
     ET.indent(root)
     return '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _placement(T: np.ndarray) -> tuple[Vector3, Quaternion]:
+    """A homogeneous transform as Foxglove's translation and rotation."""
+    q = pin.Quaternion(np.ascontiguousarray(T[:3, :3])).coeffs()  # x, y, z, w
+    return (Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+            Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+
+
+def _pose(T: np.ndarray) -> Pose:
+    position, orientation = _placement(T)
+    return Pose(position=position, orientation=orientation)
+
+
+def robot_shapes(segments: list[tuple[str, np.ndarray, float]], t: float) -> SceneUpdate:
+    """The robot as a capsule (a cylinder and two spheres) around each segment, one entity per link
+    in its frame (moved by /tf); the shapes sent before are deleted."""
+    stamp, d = Timestamp.from_epoch_secs(t), 2 * CAPSULE_RADIUS_M
+
+    def ends(T: np.ndarray, length: float) -> list[SpherePrimitive]:
+        return [SpherePrimitive(pose=_pose(T @ pin.SE3(np.eye(3), np.array([0.0, 0.0, z])).homogeneous),
+                                size=Vector3(x=d, y=d, z=d), color=_CAPSULE_COLOUR) for z in (-length / 2, length / 2)]
+    return SceneUpdate(
+        deletions=[SceneEntityDeletion(timestamp=stamp, type=SceneEntityDeletionType.All)],
+        entities=[SceneEntity(timestamp=stamp, frame_id=link, id=link, frame_locked=True, cylinders=[
+            CylinderPrimitive(pose=_pose(T), size=Vector3(x=d, y=d, z=length), bottom_scale=1.0, top_scale=1.0,
+                              color=_CAPSULE_COLOUR)], spheres=ends(T, length))
+            for link, T, length in segments])
 
 
 def _origin(joint: ET.Element) -> np.ndarray:
@@ -167,6 +215,7 @@ class _Active:
         self.pm = pinocchio_model(model)
         self.data = self.pm.createData()
         root = ET.fromstring(self.description)
+        self.segments = _segments(model, root)
         # every URDF joint: (parent link, child link, Pinocchio joint id or 0 for a fixed joint, its origin)
         self.tree = [(j.find("parent").get("link"), j.find("child").get("link"),
                       self.pm.getJointId(j.get("name")) if j.get("type") == "revolute" else 0, _origin(j))
@@ -177,10 +226,9 @@ class _Active:
 
 
 def _transform(parent: str, child: str, T, stamp: Timestamp) -> FrameTransform:
-    q = pin.Quaternion(np.ascontiguousarray(T[:3, :3])).coeffs()  # x, y, z, w
+    translation, rotation = _placement(T)
     return FrameTransform(timestamp=stamp, parent_frame_id=parent, child_frame_id=child,
-                          translation=Vector3(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-                          rotation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])))
+                          translation=translation, rotation=rotation)
 
 
 class LiveView:
@@ -200,13 +248,14 @@ class LiveView:
     def deploy(self, spec: DeploymentSpec, t: float) -> list[Payload]:
         self.active = _Active(spec)
         self._last.clear()
-        return [self.description(t)]
+        return self.robot(t)
 
-    def description(self, t: float) -> Payload:
-        """The active deployment's robot description (InputError before any deployment)."""
+    def robot(self, t: float) -> list[Payload]:
+        """The active deployment's robot description and shapes (InputError before any deployment)."""
         if self.active is None:
             raise InputError("live view", "no deployment yet: no robot description")
-        return Payload(ROBOT_DESCRIPTION, _json({"data": self.active.description}, ROBOT_DESCRIPTION.topic), t)
+        return [Payload(ROBOT_DESCRIPTION, compact_json({"data": self.active.description}, ROBOT_DESCRIPTION.topic), t),
+                Payload(ROBOT_SHAPES, robot_shapes(self.active.segments, t).encode(), t)]
 
     def due(self, channel: ViewChannel, t: float) -> bool:
         """Whether a state-rate message at ``t`` would be sent (a receiver may skip decoding it)."""
@@ -227,7 +276,7 @@ class LiveView:
         if not self._due(JOINT_STATES, t):
             return []
         names = self._names(msg.deployment_id, msg.q.size)
-        out = [Payload(JOINT_STATES, _json({"seq": msg.seq, "time": msg.time, "deployment_id": msg.deployment_id,
+        out = [Payload(JOINT_STATES, compact_json({"seq": msg.seq, "time": msg.time, "deployment_id": msg.deployment_id,
                                             "status": msg.status, "name": names, "position": msg.q.tolist(),
                                             "velocity": msg.qd.tolist()}, JOINT_STATES.topic), t)]
         if names:
@@ -247,7 +296,7 @@ class LiveView:
     def command(self, msg: TorqueCommand, t: float) -> list[Payload]:
         if not self._due(JOINT_COMMANDS, t):
             return []
-        return [Payload(JOINT_COMMANDS, _json({"seq": msg.seq, "deployment_id": msg.deployment_id,
+        return [Payload(JOINT_COMMANDS, compact_json({"seq": msg.seq, "deployment_id": msg.deployment_id,
                                                "name": self._names(msg.deployment_id, msg.tau.size),
                                                "effort": msg.tau.tolist()}, JOINT_COMMANDS.topic), t)]
 
@@ -255,7 +304,7 @@ class LiveView:
         a = self.active
         band = a.band if a is not None and a.id == msg.deployment_id else (None, None)
         error = (np.asarray(msg.q_d) - np.asarray(msg.q)).tolist() if msg.q and msg.q_d else []
-        return [Payload(DIAGNOSTICS, _json({
+        return [Payload(DIAGNOSTICS, compact_json({
             "time": msg.time, "deployment_id": msg.deployment_id, "mode": msg.mode, "error_norm": msg.error_norm,
             "joint_error": error, "kappa_c": msg.kappa_c, "kappa_eff": msg.kappa_eff, "rho_norm": msg.rho_norm,
             "one_plus_rho_norm": 1.0 + msg.rho_norm, "psd_max": msg.psd_max, "psd_band_min": band[0],
@@ -287,7 +336,7 @@ class LiveView:
         if seen:
             shown = {k: row[k] for k in ("seq", "detected", "library", "modules", "source")}
         pending = None if api is None else api["pending"]
-        return Payload(TOPOLOGY, _json({
+        return Payload(TOPOLOGY, compact_json({
             **shown, "status": row["status"] if seen else None, "reason": row["reason"] if seen else None,
             "pending_seq": None if pending is None else pending["seq"],
             "pending_modules": [] if pending is None else pending["modules"],
@@ -324,14 +373,18 @@ def _checked_topology_state(answer) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
-# The Foxglove layout of these channels (deploy/foxglove/mrrctl.json)
+# The layout of these channels (deploy/foxglove/, written by services/layouts.py)
 # ---------------------------------------------------------------------------------------------
+_SERIES = {"enabled": True, "timestamp_method": "receiveTime"}  # what the older format needs of a series
+
+
 def _plot(title: str, y_label: str, *series: tuple, by_index: bool = False) -> fl.PlotPanel:
     """A time plot of ``series`` = (field of /diagnostics, label[, line style])."""
-    return fl.PlotPanel(title=title, config=fl.PlotConfig(y_axis_label=y_label, show_legend=True, paths=[
-        fl.PlotSeries(value=f"{DIAGNOSTICS.topic}.{name}", label=label, line_style=style[0] if style else None,
-                      array_expansion="byIndex" if by_index else None)
-        for name, label, *style in series]))
+    return fl.PlotPanel(title=title, config=fl.PlotConfig(
+        y_axis_label=y_label, show_legend=True, x_axis_val="timestamp", paths=[
+            fl.PlotSeries(value=f"{DIAGNOSTICS.topic}.{name}", label=label, line_style=style[0] if style else None,
+                          array_expansion="byIndex" if by_index else None, **_SERIES)
+            for name, label, *style in series]))
 
 
 def _column(*panels) -> fl.SplitContainer:
@@ -339,14 +392,17 @@ def _column(*panels) -> fl.SplitContainer:
 
 
 def layout() -> fl.Layout:
-    """The 3D panel (the URDF of /robot_description moved by /tf) beside plots like the paper's
-    Figs. 7-9: the tracking error norm, the joint errors, kappa_C against 1 + ||rho||, max PSD_m in
-    its band; under them the mode, loop latency, drops and the topology."""
-    three_d = fl.ThreeDeePanel(title="robot", config=fl.ThreeDeeConfig(
-        follow_tf=WORLD_LINK, layers={
-            "grid": fl.BaseRendererGridLayerSettings(),
-            "robot": fl.BaseRendererUrdfLayerSettings(source_type="topic", topic=ROBOT_DESCRIPTION.topic,
-                                                      control_mode="transforms")}))
+    """The 3D panel (the URDF of /robot_description and the capsules of /robot_shapes, moved by /tf)
+    beside plots like the paper's Figs. 7-9: the tracking error norm, the joint errors, kappa_C
+    against 1 + ||rho||, max PSD_m in its band; under them the mode, loop latency, drops and the topology."""
+    three_d = fl.ThreeDeePanel(title="robot: URDF and link capsules", config=fl.ThreeDeeConfig(
+        follow_tf=WORLD_LINK, camera_state=fl.ThreeDeeCameraState(distance=3.0, phi=60.0, theta_offset=45.0,
+                                                                  target_offset=[0.0, 0.0, 0.4], perspective=True),
+        layers={"grid": fl.BaseRendererGridLayerSettings(instance_id="grid", label="grid", visible=True, order=1),
+                "robot": fl.BaseRendererUrdfLayerSettings(
+                    instance_id="robot", label="robot (URDF)", visible=True, order=2, source_type="topic",
+                    topic=ROBOT_DESCRIPTION.topic, frame_prefix="", display_mode="auto", control_mode="transforms")},
+        topics={ROBOT_SHAPES.topic: fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
     figures = _column(
         _plot("tracking error norm (Fig. 7)", "‖e‖ rad", ("error_norm", "‖e‖")),
         _plot("joint tracking errors (Fig. 8)", "e rad", ("joint_error", "e"), by_index=True),
@@ -356,7 +412,7 @@ def layout() -> fl.Layout:
               ("psd_band_min", "band min", "dashed"), ("psd_band_max", "band max", "dashed")))
     loop = _column(
         fl.StateTransitionsPanel(title="mode", config=fl.StateTransitionsConfig(paths=[
-            fl.StateTransitionsSeries(value=f"{DIAGNOSTICS.topic}.mode", label="mode")])),
+            fl.StateTransitionsSeries(value=f"{DIAGNOSTICS.topic}.mode", label="mode", **_SERIES)])),
         _plot("loop latency", "µs", ("loop_us_p50", "p50"), ("loop_us_p99", "p99")),
         _plot("drops and limits", "count", ("dropped_total", "dropped"), ("missed_deadlines", "missed deadlines"),
               ("rate_limited", "rate-limited cycles")),

@@ -24,7 +24,7 @@ from mcap.writer import Writer
 from .deployment import DeploymentSpec, local_spec
 from .errors import InputError
 from .keys import robot_keys
-from .live_view import LiveView, Payload, ViewChannel
+from .live_view import LiveView, Payload, ViewChannel, compact_json
 from .messages import MODES, PLANT_STATUSES, Diagnostics, JointState, Topology, TorqueCommand
 from .plant import Plant
 from .simulation import Scenario, SimulationResult
@@ -40,9 +40,11 @@ _COUNT = {"type": "integer", "minimum": 0}
 _STRING = {"type": "string"}
 
 
-def _schema(title: str, description: str, properties: dict) -> dict:
+def _schema(title: str, description: str, properties: dict, optional: tuple = ()) -> dict:
+    """A closed schema: every field of ``properties`` required but those of ``optional`` (left out with no value)."""
     return {"$schema": SCHEMA_DIALECT, "title": title, "description": description, "type": "object",
-            "properties": properties, "required": list(properties), "additionalProperties": False}
+            "properties": properties, "required": [name for name in properties if name not in optional],
+            "additionalProperties": False}
 
 
 SCHEMAS = {
@@ -53,26 +55,22 @@ SCHEMAS = {
                            {"seq": _COUNT, "tau": _NUMBERS, "deployment_id": _STRING}),
     Diagnostics: _schema("mrrctl.Diagnostics", "the controller's diagnostics", {
         "time": _NUMBER, "deployment_id": _STRING, "mode": {"type": "string", "enum": list(MODES)},
-        "kappa_c": _NUMBER, "kappa_eff": _NUMBER, "rho_norm": _NUMBER, "psd_max": {"type": ["number", "null"]},
+        "kappa_c": _NUMBER, "kappa_eff": _NUMBER, "rho_norm": _NUMBER, "psd_max": _NUMBER,
         "error_norm": _NUMBER, "loop_us_p50": _NUMBER, "loop_us_p99": _NUMBER, "missed_deadlines": _COUNT,
         "cycles": _COUNT, "dropped": {"type": "object", "additionalProperties": _COUNT},
         "flags": {"type": "array", "items": _STRING}, "dof": {"type": "integer", "minimum": 1},
         "q": _NUMBERS, "q_d": _NUMBERS, "rate_limited": _COUNT, "xi_bound": _NUMBER,
-        "flag_counts": {"type": "object", "additionalProperties": _COUNT}}),
+        "flag_counts": {"type": "object", "additionalProperties": _COUNT}}, optional=("psd_max",)),  # no PSD yet
 }
 _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnostics"}
 
 
 def message_json(msg) -> bytes:
-    """A bus message as a compact JSON object (arrays as lists); InputError if a number is not finite."""
-    obj = {}
-    for f in fields(msg):
-        value = getattr(msg, f.name)
-        obj[f.name] = value.tolist() if isinstance(value, np.ndarray) else value
-    try:
-        return json.dumps(obj, allow_nan=False, separators=(",", ":")).encode()
-    except ValueError:
-        raise InputError(f"recording {type(msg).__name__}", "a number is not finite (JSON has no NaN)") from None
+    """A bus message as a compact JSON object (arrays as lists, a field of no value left out);
+    InputError if a number is not finite."""
+    obj = {f.name: getattr(msg, f.name) for f in fields(msg)}
+    return compact_json({k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in obj.items()},
+                        f"recording {type(msg).__name__}")
 
 
 def _ns(t: float, where: str) -> int:

@@ -20,6 +20,7 @@ from mcap.reader import make_reader
 
 from services.bus import open_session
 from services.cli import main
+from shared.app_schema import app_schema_problems
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import Diagnostics, JointState, Topology, TorqueCommand, decode, encode
@@ -74,11 +75,12 @@ def _bus_counts(records: dict) -> dict:
 def _check_schemas(records: dict) -> None:
     for topic, items in records.items():
         schema, channel = items[0][0], items[0][1]
-        if topic == TRANSFORMS.topic:
-            continue  # protobuf: decoded by _read with its schema
+        if schema.encoding == "protobuf":
+            continue  # the transforms, the shapes: decoded by _read with their schema
         assert schema.encoding == "jsonschema" and channel.message_encoding == "json", topic
         document = json.loads(schema.data)
         assert jsonschema_rs.meta.is_valid(document), topic
+        assert app_schema_problems(document) == [], topic  # one that Foxglove and Lichtblick parse
         validator = jsonschema_rs.validator_for(document)
         for _, _, _, obj in items:
             validator.validate(obj)
@@ -114,7 +116,7 @@ def test_recorder_writes_one_channel_per_key_with_the_messages_and_their_times(t
         assert message.publish_time == round(0.002 * (k + 1) * 1e9)  # the time of the state it answers
     assert commands[5][2].publish_time == commands[5][2].log_time == round(200.0 * 1e9)
     diagnostics = [obj for _, _, _, obj in records[keys.diagnostics]]
-    assert diagnostics[0] == asdict(_diagnostics(0.5, None)) and diagnostics[0]["psd_max"] is None
+    assert diagnostics[0] == {k: v for k, v in asdict(_diagnostics(0.5, None)).items() if k != "psd_max"}  # none yet
     assert diagnostics[1]["psd_max"] == 0.25 and diagnostics[1]["kappa_c"] == 41.0
     _check_schemas(records)
 
@@ -181,7 +183,7 @@ def test_mrrctl_record_writes_what_the_bus_carried(tmp_path):
     assert summary["counts"] == {t: len(v) for t, v in records.items()}
     assert [obj["q"] for *_, obj in records[keys.state]] == [[0.01 * k, 0.3] for k in range(1, states + 1)]
     assert [obj["tau"] for *_, obj in records[keys.command]] == [[1.0 + k, -2.0] for k in range(1, states + 1)]
-    assert [obj["psd_max"] for *_, obj in records[keys.diagnostics]] == [None, 0.1, 0.2]
+    assert [obj.get("psd_max") for *_, obj in records[keys.diagnostics]] == [None, 0.1, 0.2]  # the first: left out
     for topic in _bus_counts(records):
         for _, _, message, obj in records[topic]:
             assert before * 1e9 <= message.log_time <= after * 1e9, topic  # receive time
@@ -243,7 +245,8 @@ def test_mrrctl_sim_record_holds_each_run_as_the_bus_would(tmp_path, capsys):
     for r in results:
         view = [obj for *_, obj in records["/diagnostics"] if obj["deployment_id"] == f"paper-5/{r.controller}"]
         assert len(view) == steps // 10
-        assert [(d["psd_band_min"], d["psd_band_max"]) for d in view] == [r.psd_band or (None, None)] * len(view)
+        assert [(d.get("psd_band_min"), d.get("psd_band_max")) for d in view] == \
+            [r.psd_band or (None, None)] * len(view)
         np.testing.assert_array_equal([d["one_plus_rho_norm"] for d in view], 1.0 + r.rho_norm[::10])
     _check_schemas(records)
     assert main(["sim", "panda", "--duration", "0.1", "--record", str(tmp_path / "x.txt")]) == 2

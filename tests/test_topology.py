@@ -193,8 +193,9 @@ def test_confirm_waits_for_the_accept(system, monkeypatch, capsys):
     with connect(system["view"], subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=TIMEOUT_S) as ws:
         client = FoxgloveClient(ws)
         client.subscribe({TOPOLOGY.topic})
-        client.until(lambda ms: any(m["seq"] == topology.seq and m["modules"] == PAPER_5 and m["status"] == "pending"
-                                    and m["pending_seq"] == topology.seq and m["policy"] == "confirm"
+        client.until(lambda ms: any(m["seq"] == topology.seq and m["modules"] == PAPER_5
+                                    and m.get("status") == "pending" and m.get("pending_seq") == topology.seq
+                                    and m.get("policy") == "confirm"
                                     for _, _, m in ms), "the pending topology in the live view")
     states = system["states"]
     mark = len(states.items)

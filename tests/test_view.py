@@ -12,21 +12,26 @@ import struct
 import subprocess
 import sys
 
+import jsonschema_rs
 import numpy as np
 import pinocchio as pin
 import pytest
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
 from websockets.sync.client import connect
 
 from services import bus
 from services.cli import main
 from services.compose import Stack
+from services.layouts import FOXGLOVE_LAYOUT, OLDER_LAYOUT, layout_files
 from services.view import view_services
 from shared.deployment import deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
-from shared.live_view import CHANNELS, DIAGNOSTICS, JOINT_STATES, TOPOLOGY, TRANSFORMS, LiveView, layout
+from shared.app_schema import app_schema_problems
+from shared.live_view import CHANNELS, DIAGNOSTICS, JOINT_STATES, ROBOT_SHAPES, TOPOLOGY, TRANSFORMS, LiveView
 from shared.messages import Diagnostics, JointState, Topology, TorqueCommand, encode
+from shared.recording import Recorder
 from shared.tuner import psd_noise_level
 from shared.urdf import TOOL_FRAME, WORLD_LINK, load_urdf
 from stacks import ROOT, PrivateBus, free_port, scenario_deployment, service_processes, wait_gone
@@ -82,8 +87,8 @@ def test_payloads_follow_the_deployment_and_match_the_urdf_kinematics():
     view = LiveView(rate_hz=50.0)
     assert view.state(JointState(1, 0.0, np.zeros(6), np.zeros(6), "d1"), 10.0)[0].channel is JOINT_STATES
     with pytest.raises(InputError, match="no deployment"):
-        view.description(10.0)
-    (description,) = view.deploy(spec, 10.0)
+        view.robot(10.0)
+    description, shapes = view.deploy(spec, 10.0)
     urdf = json.loads(description.data)["data"]
     assert urdf.count("<visual>") >= 2 * spec.model.dof  # a primitive per joint axis and per segment
     tf_class = protobuf_class(TRANSFORMS.schema_name, TRANSFORMS.schema)
@@ -110,7 +115,32 @@ def test_payloads_follow_the_deployment_and_match_the_urdf_kinematics():
     assert d["flags"] == ["rate_limited"] and d["flag_counts"] == {"rate_limited": 7}
     assert d["psd_band_min"] < d["psd_band_max"]
     before = json.loads(view.diagnostics(_diagnostics("d0", [], []), 10.3)[0].data)
-    assert before["joint_error"] == [] and before["psd_band_min"] is None
+    assert before["joint_error"] == [] and not {"psd_max", "psd_band_min", "psd_band_max"} & set(before)  # no values
+    check_shapes(shapes, urdf, q, tf_class.FromString(transforms.data))
+
+
+def check_shapes(shapes, urdf: str, q: np.ndarray, transforms) -> None:
+    """The capsules of /robot_shapes: one entity per link in its frame, a cylinder between two
+    spheres; moved by the transforms at ``q``, the spheres' centres are the joints' origins and the
+    tool's by Pinocchio from the URDF."""
+    update = protobuf_class(ROBOT_SHAPES.schema_name, ROBOT_SHAPES.schema).FromString(shapes.data)
+    assert [d.type for d in update.deletions] == [1]  # ALL: a redeploy's fewer links leave none behind
+    poses = world_poses(transforms)
+    ends = []
+    for entity in update.entities:
+        assert entity.frame_locked and entity.frame_id == entity.id and len(entity.cylinders) == 1
+        c = entity.cylinders[0]
+        assert c.bottom_scale == c.top_scale == 1.0 and c.size.z > 0 and len(entity.spheres) == 2
+        for sphere in entity.spheres:
+            p = sphere.pose.position
+            ends.append((poses[entity.frame_id] @ [p.x, p.y, p.z, 1.0])[:3])
+    model = load_urdf(urdf)
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, q)
+    expected = [data.oMi[j].translation for j in range(1, model.njoints)]
+    expected.append(data.oMf[model.getFrameId(TOOL_FRAME)].translation)
+    for point in expected:
+        assert min(np.linalg.norm(point - e) for e in ends) < 1e-9, point
 
 
 def _row(seq: int, detected: float, modules: list, status: str, reason=None) -> dict:
@@ -122,27 +152,26 @@ def _row(seq: int, detected: float, modules: list, status: str, reason=None) -> 
 def test_topology_payload_shows_the_plants_chain_and_what_config_api_made_of_it():
     view, paper_2, paper_5 = LiveView(), ["1", "21", "4", "22", "5", "23"], ["1", "21", "4", "22", "8", "5", "23", "16"]
     (p,) = view.topology_state(None, 1.0)  # nothing detected, config_api not reachable
-    assert p.channel is TOPOLOGY and json.loads(p.data) == {
-        "seq": 0, "detected": 0.0, "library": "", "modules": [], "source": "", "status": None, "reason": None,
-        "pending_seq": None, "pending_modules": [], "policy": None, "dropped_total": None}
+    assert p.channel is TOPOLOGY and json.loads(p.data) == {  # no values: fields left out
+        "seq": 0, "detected": 0.0, "library": "", "modules": [], "source": "", "pending_modules": []}
     (p,) = view.topology(Topology(2, 100.0, "improv", paper_2, "plant_sim"), 2.0)
     shown = json.loads(p.data)  # config_api has not seen it yet
-    assert (shown["seq"], shown["modules"], shown["status"], shown["policy"]) == (2, paper_2, None, None)
+    assert (shown["seq"], shown["modules"]) == (2, paper_2) and not {"status", "policy"} & set(shown)
     answer = {"robot": "r", "policy": "confirm", "policy_updated": None, "policy_updated_by": None,
               "detected": _row(2, 100.0, paper_2, "pending"), "pending": _row(2, 100.0, paper_2, "pending"),
               "history": [], "dropped": {"invalid": 2, "future": 1}}
     shown = json.loads(view.topology_state(answer, 3.0)[0].data)
     assert shown == {"seq": 2, "detected": 100.0, "library": "improv", "modules": paper_2, "source": "plant_sim",
-                     "status": "pending", "reason": None, "pending_seq": 2, "pending_modules": paper_2,
+                     "status": "pending", "pending_seq": 2, "pending_modules": paper_2,
                      "policy": "confirm", "dropped_total": 3}
     # a newer report than config_api's: shown, with no status until config_api has it
     shown = json.loads(view.topology(Topology(3, 101.0, "improv", paper_5, "plant_sim"), 4.0)[0].data)
-    assert (shown["seq"], shown["modules"], shown["status"], shown["pending_seq"]) == (3, paper_5, None, 2)
+    assert (shown["seq"], shown["modules"], shown["pending_seq"]) == (3, paper_5, 2) and "status" not in shown
     # config_api's newer one (a report the view missed) wins; a refusal shows its reason
     answer = {**answer, "detected": _row(4, 102.0, ["1", "99"], "refused", "unknown module ID '99'"), "pending": None}
     shown = json.loads(view.topology_state(answer, 5.0)[0].data)
-    assert (shown["seq"], shown["modules"], shown["status"], shown["reason"], shown["pending_seq"]) == \
-        (4, ["1", "99"], "refused", "unknown module ID '99'", None)
+    assert (shown["seq"], shown["modules"], shown["status"], shown["reason"]) == \
+        (4, ["1", "99"], "refused", "unknown module ID '99'") and "pending_seq" not in shown
     for bad, where in (({**answer, "policy": 3}, "policy"), ({**answer, "dropped": {"x": "1"}}, "dropped.x"),
                        ({**answer, "detected": {**answer["detected"], "modules": [1]}}, r"detected.modules\[0\]"),
                        ({**answer, "pending": {"seq": 1}}, "pending.detected"), ([], "answer")):
@@ -267,12 +296,13 @@ def test_view_server_streams_a_running_stack_to_a_foxglove_client(tmp_path):
                 return (states and any(ns in states for ns, _ in _by_topic(messages, TRANSFORMS.topic))
                         and any(f'name="{spec.model.name}"' in m["data"].split("\n")[1]
                                 for _, m in _by_topic(messages, "/robot_description"))
-                        and any(m["deployment_id"] == spec.id and m["psd_band_min"] is not None
+                        and _by_topic(messages, ROBOT_SHAPES.topic)
+                        and any(m["deployment_id"] == spec.id and "psd_band_min" in m
                                 for _, m in _by_topic(messages, DIAGNOSTICS.topic)))
             messages = client.until(lambda ms: seen_all(ms, first_spec), "the first deployment's channels")
             check_streams(messages, first_spec)
             chain = list(first_spec.assembly.modules)
-            client.until(lambda ms: any(m["modules"] == chain and m["source"] == "plant_sim" and m["policy"] is None
+            client.until(lambda ms: any(m["modules"] == chain and m["source"] == "plant_sim" and "policy" not in m
                                         for _, m in _by_topic(ms, TOPOLOGY.topic)), "the plant's topology")
             client.get_parameter("/robot_description")
             client.until(lambda _: "/robot_description" in client.parameters, "the description parameter")
@@ -310,7 +340,15 @@ def check_streams(messages: list, spec) -> None:
     d = diagnostics[-1]
     assert len(d["joint_error"]) in (0, spec.model.dof) and d["one_plus_rho_norm"] == 1.0 + d["rho_norm"]
     assert d["mode"] in ("hold", "trajectory", "idle") and d["psd_band_min"] < d["psd_band_max"]
-    assert {"kappa_c", "kappa_eff", "psd_max", "loop_us_p99", "dropped_total", "rate_limited"} <= set(d)
+    assert {"kappa_c", "kappa_eff", "loop_us_p99", "dropped_total", "rate_limited"} <= set(d)
+    validators = {c.topic: jsonschema_rs.validator_for(json.loads(c.schema)) for c in CHANNELS
+                  if c.message_encoding == "json"}
+    for topic, _, m in messages:  # every JSON message is one its advertised schema describes
+        if topic in validators:
+            validators[topic].validate(m)
+    frames = {t.child_frame_id for _, message in paired for t in message.transforms}
+    shapes = _by_topic(messages, ROBOT_SHAPES.topic)[-1][1]
+    assert shapes.entities and {e.frame_id for e in shapes.entities} <= frames  # the links, moved by /tf
 
 
 def test_mrrctl_view_checks_its_arguments(capsys):
@@ -345,9 +383,67 @@ def test_up_view_service_starts_and_reports_ready(tmp_path):
     assert wait_gone(stack.pids), out.getvalue()
 
 
-def test_shipped_layout_is_the_views_and_plots_its_fields():
-    text = (ROOT / "deploy" / "foxglove" / "mrrctl.json").read_text()
-    assert json.loads(text) == json.loads(layout().to_json())  # regenerate the file from shared.live_view.layout
+def test_every_schema_is_one_the_apps_parse(tmp_path):
+    advertised = {c.topic: json.loads(c.schema) for c in CHANNELS if c.schema_encoding == "jsonschema"}
+    assert len(advertised) == 5
+    recorded = tmp_path / "run.mcap"
+    with Recorder(recorded, robot="arm") as rec:
+        rec.deployment(deployment_spec(scenario_deployment("d1", "paper-5")), 1.0)
+        rec.state(JointState(1, 0.0, np.zeros(6), np.zeros(6), "d1"), 1.1)
+        rec.command(TorqueCommand(1, np.zeros(6), "d1"), 1.1)
+        rec.diagnostics(_diagnostics("d1", [0.0] * 6, [0.1] * 6), 1.2)
+        rec.topology(Topology(1, 1.0, "improv", ["1", "21"], "plant_sim"), 1.3)
+    with open(recorded, "rb") as f:
+        summary = make_reader(f).get_summary()
+    written = {f"mcap {s.name}": json.loads(s.data) for s in summary.schemas.values() if s.encoding == "jsonschema"}
+    assert len(written) == 8  # the view's five and the bus keys' three
+    for name, schema in {**advertised, **written}.items():
+        assert app_schema_problems(schema) == [], name
+    # what the apps refuse, each named
+    diagnostics = advertised[DIAGNOSTICS.topic]
+    for field, wrong, problem in (
+            ("psd_max", {"type": ["number", "null"]}, "psd_max: type arrays"),
+            ("psd_max", {"type": "null"}, "psd_max: unsupported type 'null'"),
+            ("joint_error", {"type": "array", "items": {"type": "array", "items": {"type": "number"}}},
+             "joint_error[]: arrays of arrays"),
+            ("joint_error", {"type": "array"}, "joint_error: an array needs one items schema"),
+            ("mode", {"oneOf": [{"const": "hold"}]}, "mode: oneOf alternatives must all be number constants"),
+            ("deployment_id", {"type": "string", "contentEncoding": "hex"}, "deployment_id: contentEncoding 'hex'"),
+            ("dropped", {"type": "object", "properties": {"late": {"type": ["integer", "null"]}}},
+             "dropped.late: type arrays")):
+        broken = {**diagnostics, "properties": {**diagnostics["properties"], field: wrong}}
+        (found,) = app_schema_problems(broken)
+        assert found.startswith(f"schema.{problem}"), found
+    assert app_schema_problems({"type": ["object", "null"]}) != []
+    assert app_schema_problems({**diagnostics, "properties": {**diagnostics["properties"], "on": {"type": "boolean"},
+                                                              "raw": {"type": "string", "contentEncoding": "base64"},
+                                                              "level": {"oneOf": [{"const": 0}, {"const": 1}]}}}) == []
+
+
+def test_shipped_layouts_are_the_generators_and_plot_the_views_fields():
+    files = layout_files()
+    assert set(files) == {FOXGLOVE_LAYOUT, OLDER_LAYOUT}
+    for path, text in files.items():
+        assert path.read_text() == text, f"{path.name}: run python -m services.layouts"
+    text = files[FOXGLOVE_LAYOUT]
     plotted = re.findall(r'"value": "/diagnostics\.(\w+)"', text)
     assert len(plotted) >= 10 and set(plotted) <= set(json.loads(DIAGNOSTICS.schema)["properties"])
-    assert '"topic": "/robot_description"' in text
+    older = json.loads(files[OLDER_LAYOUT])
+    assert {"configById", "globalVariables", "playbackConfig", "userNodes", "layout"} <= set(older)
+
+    def leaves(node):
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+    panels = leaves(older["layout"])
+    assert sorted(panels) == sorted(older["configById"]) and len(panels) == text.count('"panelType"')
+    titles = [older["configById"][p]["foxglovePanelTitle"] for p in panels]
+    assert titles == re.findall(r'"title": "([^"]+)"', text)  # every panel titled, in the same order
+    three_d = older["configById"][panels[0]]
+    assert panels[0].startswith("3D!") and three_d["topics"][ROBOT_SHAPES.topic]["visible"] is True
+    assert {k: three_d["layers"]["robot"][k] for k in ("layerId", "instanceId", "visible", "sourceType", "topic")} == {
+        "layerId": "foxglove.Urdf", "instanceId": "robot", "visible": True, "sourceType": "topic",
+        "topic": "/robot_description"}
+    series = [s for p in panels for s in older["configById"][p].get("paths", [])]  # plots and the mode
+    assert all(s["enabled"] and s["timestampMethod"] == "receiveTime" for s in series)
+    assert [s["value"] for s in series if "joint_error" in s["value"]] == [
+        f"/diagnostics.joint_error[{k}]" for k in range(8)]  # no array expansion in the older format
+    assert {s["value"].split(".")[1].split("[")[0] for s in series} == set(plotted)
