@@ -396,7 +396,8 @@ def layout() -> fl.Layout:
     beside plots like the paper's Figs. 7-9: the tracking error norm, the joint errors, kappa_C
     against 1 + ||rho||, max PSD_m in its band; under them the mode, loop latency, drops and the topology."""
     three_d = fl.ThreeDeePanel(title="robot: URDF and link capsules", config=fl.ThreeDeeConfig(
-        follow_tf=WORLD_LINK, camera_state=fl.ThreeDeeCameraState(distance=3.0, phi=60.0, theta_offset=45.0,
+        follow_tf=WORLD_LINK, scene=fl.BaseRendererSceneSettings(transforms=fl.BaseRendererTransforms(show_label=False)),
+        camera_state=fl.ThreeDeeCameraState(distance=3.0, phi=60.0, theta_offset=45.0,
                                                                   target_offset=[0.0, 0.0, 0.4], perspective=True),
         layers={"grid": fl.BaseRendererGridLayerSettings(instance_id="grid", label="grid", visible=True, order=1),
                 "robot": fl.BaseRendererUrdfLayerSettings(
