@@ -31,7 +31,7 @@ from shared.deployment import DeploymentSpec, build_deployment, deployment_spec
 from shared.errors import InputError
 from shared.keys import robot_keys
 from shared.messages import DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand, TrajectoryRequest, decode, encode
-from shared.motion import scenario_trajectories
+from shared.motion import prepare_named, scenario_trajectories
 
 DIAGNOSTICS_HZ = 50.0
 LIMITED_NOTES = frozenset({"deployment", "trajectory"})  # kinds of cycle notes that hostile input can repeat
@@ -248,7 +248,15 @@ class CycleHost:
             self._post(lambda: self.cycle.flag("trajectory_refused"))
             self._log_limited("trajectory", f"trajectory request refused: {e}")
             return
-        self._post(lambda: self._trajectory(request))
+        active = self.cycle.active
+        if request.kind != "named" or active is None:
+            self._post(lambda: self._trajectory(request))
+            return
+
+        def prepared() -> None:  # a named trajectory's costly part (the excitation's optimisation) off the loop
+            prepare_named(request.name, active.model, self.cycle.named)
+            self._post(lambda: self._trajectory(request))
+        background_thread(prepared, "trajectory-prepare")
 
     def _trajectory(self, request: TrajectoryRequest) -> None:
         """(caller holds the lock)"""

@@ -57,7 +57,8 @@ class ViewServer:
         self.keys = robot_keys(robot)
         self.view = LiveView()
         self.api = api.rstrip("/")
-        self.rejected = {"state": 0, "command": 0, "diagnostics": 0, "deployment": 0, "topology": 0}
+        self.rejected = {"state": 0, "command": 0, "diagnostics": 0, "deployment": 0, "topology": 0,
+                         "identification": 0}
         self._lock = threading.Lock()
         self._resend = threading.Event()
         self._deployments = Mailbox()
@@ -76,6 +77,7 @@ class ViewServer:
             subscribe(self.keys.state, self._listener("state", JointState, self.view.state, JOINT_STATES)),
             subscribe(self.keys.command, self._listener("command", TorqueCommand, self.view.command, JOINT_COMMANDS)),
             subscribe(self.keys.diagnostics, self._listener("diagnostics", Diagnostics, self.view.diagnostics)),
+            subscribe(self.keys.identification, self._identification),
             *follow_deployments(self.session, self.keys, self._deployments),
             # the plant publishes its topology and answers queries for it (late joiners)
             *follow_latest(self.session, self.keys.topology, self.keys.alive("plant"),
@@ -111,6 +113,14 @@ class ViewServer:
             with self._lock:
                 self._log(convert(msg, t))
         return received
+
+    def _identification(self, data: bytes) -> None:
+        """mrrctl identify --live's window reports, onto /identification."""
+        with self._lock:
+            try:
+                self._log(self.view.identification(data, time.time()))
+            except InputError:
+                self.rejected["identification"] += 1
 
     def _log(self, payloads: list[Payload]) -> None:
         for p in payloads:

@@ -23,6 +23,7 @@ class Keys:
     resume: str  # ResumeRequest, operator (mrrctl resume) -> plant: leave the safe state
     topology: str  # Topology, plant -> config_api (answered to queries): the chain the plant detects
     reconfigure: str  # ReconfigureRequest, operator (mrrctl plant reconfigure) -> simulated plant
+    identification: str  # JSON, mrrctl identify --live -> the live view: the conformance of each window
 
     def alive(self, service: str) -> str:
         """Liveliness token key of one service of this robot."""
@@ -52,4 +53,4 @@ def robot_keys(robot: str) -> Keys:
     root = f"mrrctl/{check_robot_name(robot)}"
     return Keys(robot, root, f"{root}/state", f"{root}/command", f"{root}/diagnostics",
                 f"{root}/deployment", f"{root}/reference", f"{root}/trajectory", f"{root}/resume",
-                f"{root}/topology", f"{root}/reconfigure")
+                f"{root}/topology", f"{root}/reconfigure", f"{root}/identification")

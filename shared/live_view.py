@@ -93,7 +93,12 @@ TOPOLOGY = _json_channel("/topology", "mrrctl.view.Topology", "the chain the pla
     "seq": _COUNT, "detected": _NUMBER, "library": _STRING, "modules": _NAMES, "source": _STRING,
     "status": _OPTIONAL_STRING, "reason": _OPTIONAL_STRING, "pending_seq": _OPTIONAL_COUNT, "pending_modules": _NAMES,
     "policy": _OPTIONAL_STRING, "dropped_total": _OPTIONAL_COUNT})
-CHANNELS = (JOINT_STATES, JOINT_COMMANDS, TRANSFORMS, ROBOT_DESCRIPTION, DIAGNOSTICS, TOPOLOGY)
+IDENTIFICATION = _json_channel("/identification", "mrrctl.view.Identification", "mrrctl identify --live: the "
+                               "conformance of each window (samples whose torque left the enclosure of rho) and "
+                               "the rolling count of windows outside", {
+    "deployment_id": _STRING, "samples": _COUNT, "fraction_outside": _NUMBERS, "outside": {"type": "boolean"},
+    "rho_norm_mean": _NUMBER, "windows": _COUNT, "windows_outside": _COUNT, "time": _NUMBER})
+CHANNELS = (JOINT_STATES, JOINT_COMMANDS, TRANSFORMS, ROBOT_DESCRIPTION, DIAGNOSTICS, TOPOLOGY, IDENTIFICATION)
 
 
 def _json(obj: dict, where: str) -> bytes:
@@ -265,6 +270,17 @@ class LiveView:
             "flag_counts": msg.flag_counts},
             DIAGNOSTICS.topic), t)]
 
+
+    def identification(self, data: bytes, t: float) -> list[Payload]:
+        """One window's report of mrrctl identify --live (JSON), checked against the channel's fields."""
+        try:
+            obj = json.loads(data)
+        except ValueError:
+            raise InputError("identification", "not JSON") from None
+        fields_ = set(json.loads(IDENTIFICATION.schema)["properties"])
+        if not isinstance(obj, dict) or set(obj) != fields_:
+            raise InputError("identification", f"needs exactly the fields {sorted(fields_)}")
+        return [Payload(IDENTIFICATION, _json(obj, IDENTIFICATION.topic), t)]
 
     def topology(self, msg: Topology, t: float) -> list[Payload]:
         """The chain the plant reports (on the bus)."""

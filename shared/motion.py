@@ -11,7 +11,7 @@ import numpy as np
 
 from .errors import InputError
 from .model import Limits, RobotModel
-from .trajectory import PointToPoint, trajectory_from_dict
+from .trajectory import PointToPoint, rest_configuration, trajectory_from_dict
 
 SCENARIOS_ROOT = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
 # "paper" names the trajectory of the first shipped scenario that runs the active assembly, else this one
@@ -57,6 +57,15 @@ def named_trajectory(name: str, model: RobotModel, q0: np.ndarray, named: dict):
     spec = dict(named[name][1])
     spec[{"point_to_point": "q_start", "hold": "q"}.get(spec.get("kind"), "q0")] = [float(x) for x in q0]
     return trajectory_from_dict(spec, model, f"trajectory {name!r}")
+
+
+def prepare_named(name: str, model: RobotModel, named: dict) -> None:
+    """Make what named trajectory ``name`` computes once per model (the excitation's optimised
+    coefficients, cached), so that starting it later is cheap; a name that cannot run is ignored here."""
+    try:
+        named_trajectory(name, model, rest_configuration(model.limits), named)
+    except InputError:
+        pass
 
 
 def move_to(q_start: np.ndarray, target, limits: Limits, duration_s: float | None) -> PointToPoint:

@@ -61,6 +61,13 @@ SCHEMAS = {
         "flag_counts": {"type": "object", "additionalProperties": _COUNT}}),
 }
 _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnostics"}
+# the deployment each run was made of (its design left out: large, and remade from these inputs), so that
+# a recording can be identified against the model it ran (mrrctl identify)
+DEPLOYMENT_FIELDS = ("id", "assembly", "settings", "plant", "uncertainty")
+DEPLOYMENT_SCHEMA = _schema("mrrctl.Deployment", "the deployment's inputs: assembly, settings, plant spec and "
+                            "uncertainty override (null: the library's own)", {
+                                "id": _STRING, "assembly": {"type": "object"}, "settings": {"type": "object"},
+                                "plant": {"type": "object"}, "uncertainty": {"type": ["object", "null"]}})
 
 
 def message_json(msg) -> bytes:
@@ -131,8 +138,21 @@ class Recorder:
         self._write(self._view.topology(msg, t))
         return True
 
-    def deployment(self, spec: DeploymentSpec, t: float) -> None:
-        """The deployment active from ``t`` on: its robot description, joint names, transforms, band."""
+    def deployment(self, spec: DeploymentSpec, t: float, robot: str | None = None) -> None:
+        """The deployment active from ``t`` on: its inputs on ``mrrctl/<robot>/deployment``, and its robot
+        description, joint names, transforms, band on the live view's channels."""
+        robot = robot or self.robot
+        if (robot, DeploymentSpec) not in self._channels:
+            topic = robot_keys(robot).deployment
+            schema = self._writer.register_schema(DEPLOYMENT_SCHEMA["title"], "jsonschema",
+                                                  json.dumps(DEPLOYMENT_SCHEMA).encode())
+            self._channels[(robot, DeploymentSpec)] = (self._writer.register_channel(topic, "json", schema), topic)
+        channel, topic = self._channels[(robot, DeploymentSpec)]
+        data = json.dumps({f: getattr(spec.msg, f) for f in DEPLOYMENT_FIELDS}, allow_nan=False).encode()
+        count = self.counts.get(topic, 0)
+        ns = _ns(t, f"recording {topic}")
+        self._writer.add_message(channel, log_time=ns, data=data, publish_time=ns, sequence=count & 0xFFFFFFFF)
+        self.counts[topic] = count + 1
         self._write(self._view.deploy(spec, t))
 
     def close(self) -> None:
@@ -195,7 +215,7 @@ def record_run(recorder: Recorder, result: SimulationResult, plant: Plant, spec:
     deployment_id = f"{result.assembly}/{result.controller}"
     if spec.id != deployment_id:
         raise InputError(f"recording run {deployment_id}", f"spec: deployment {spec.id!r} is not the run's")
-    recorder.deployment(spec, start)
+    recorder.deployment(spec, start, robot)
     steps = result.t.size
     every = max(1, int(round(result.rate_hz / OFFLINE_DIAGNOSTICS_HZ)))
     step_us = 1e6 * result.wall_s / steps if steps else 0.0

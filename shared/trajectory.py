@@ -8,6 +8,9 @@ Sec. II.B), and their check against the joint limits.
 - ``PointToPoint``: a quintic (zero velocity and acceleration at both ends) whose duration follows
   from the velocity and acceleration limits.
 - ``Hold``: stand still.
+- ``FourierSeries``: a finite Fourier series per joint (Swevers et al. 1997) that starts and ends each
+  period at rest; ``kind: excitation`` takes the coefficients shared/identification.py optimises for
+  a well-conditioned regressor, scaled per joint to the limits from the start.
 """
 from __future__ import annotations
 
@@ -206,7 +209,80 @@ class Hold:
         return Envelope(self.q, self.q, np.zeros(self.dof), np.zeros(self.dof))
 
 
-Trajectory = SinSquared | PointToPoint | Hold
+@dataclass(frozen=True, eq=False)
+class FourierSeries:
+    """q = q0 + sum_l a_l/(w l) sin(w l t) - b_l/(w l) (cos(w l t) - 1) per joint, w = 2 pi / period;
+    ``a``, ``b`` (n, L). With sum_l a_l = 0 and sum_l l b_l = 0 it starts at rest (q0, zero velocity and
+    acceleration), and every period ends there."""
+
+    q0: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    period: float
+    duration: float = field(default=math.inf, init=False)
+
+    def __post_init__(self):
+        q0 = _vector(self.q0, None, "trajectory.q0")
+        a, b = np.asarray(self.a, dtype=float), np.asarray(self.b, dtype=float)
+        if a.shape != b.shape or a.ndim != 2 or a.shape[0] != q0.size or not np.all(np.isfinite(a) & np.isfinite(b)):
+            raise InputError("trajectory.coefficients", f"a and b must be finite ({q0.size}, L) arrays, got "
+                                                        f"{a.shape}, {b.shape}")
+        if not number(self.period, "trajectory.period_s") > 0:
+            raise InputError("trajectory.period_s", f"must be positive, got {self.period!r}")
+        object.__setattr__(self, "q0", q0)
+        object.__setattr__(self, "a", a)
+        object.__setattr__(self, "b", b)
+
+    @property
+    def dof(self) -> int:
+        return self.q0.size
+
+    @property
+    def omega(self) -> np.ndarray:
+        """(L,) the harmonics' angular frequencies w l."""
+        return 2.0 * math.pi / self.period * np.arange(1, self.a.shape[1] + 1)
+
+    def sample(self, t: float) -> Reference:
+        r = self.sample_many(np.array([t]))
+        return Reference(r.q[0], r.qd[0], r.qdd[0])
+
+    def sample_many(self, ts) -> Reference:
+        # Swevers' finite Fourier series and its two time derivatives
+        wl = self.omega
+        phase = np.asarray(ts, dtype=float)[:, None] * wl  # (k, L)
+        s, c = np.sin(phase), np.cos(phase)
+        q = self.q0 + (s / wl) @ self.a.T - ((c - 1.0) / wl) @ self.b.T
+        return Reference(q, c @ self.a.T + s @ self.b.T, (-s * wl) @ self.a.T + (c * wl) @ self.b.T)
+
+    def envelope(self) -> Envelope:
+        # triangle inequality on each harmonic's amplitude hypot(a, b): guaranteed, not attained
+        return fourier_envelope(self.q0, self.a, self.b, self.omega)
+
+
+def fourier_envelope(q0: np.ndarray, a: np.ndarray, b: np.ndarray, wl: np.ndarray) -> Envelope:
+    """Bounds on a FourierSeries' range, |velocity| and |acceleration| (triangle inequality)."""
+    amp = np.hypot(a, b)
+    centre, reach = q0 + (b / wl).sum(axis=1), (amp / wl).sum(axis=1)
+    return Envelope(centre - reach, centre + reach, amp.sum(axis=1), (amp * wl).sum(axis=1))
+
+
+def fourier_within(model: RobotModel, a: np.ndarray, b: np.ndarray, period: float, q0, scale: float) -> FourierSeries:
+    """The series of shape (``a``, ``b``) started at ``q0``, each joint scaled (and mirrored if that
+    leaves more room) to ``scale`` of the most its position range, velocity and acceleration limits allow."""
+    lim = model.limits
+    q0 = _vector(q0, model.dof, "trajectory.q0")
+    wl = 2.0 * math.pi / period * np.arange(1, a.shape[1] + 1)
+    env = fourier_envelope(np.zeros(model.dof), a, b, wl)
+    up, down = lim.position_upper - q0, q0 - lim.position_lower
+    with np.errstate(divide="ignore", invalid="ignore"):
+        motion = np.minimum(lim.velocity / env.velocity, lim.acceleration / env.acceleration)
+        keep = np.minimum(np.minimum(up / env.q_max, down / -env.q_min), motion)
+        flip = np.minimum(np.minimum(up / -env.q_min, down / env.q_max), motion)
+    factor = scale * np.where(flip > keep, -np.nan_to_num(flip, posinf=0.0), np.nan_to_num(keep, posinf=0.0))
+    return FourierSeries(q0, a * factor[:, None], b * factor[:, None], period)
+
+
+Trajectory = SinSquared | PointToPoint | Hold | FourierSeries
 
 
 def check_within_limits(trajectory: Trajectory, model: RobotModel, where: str = "trajectory") -> None:
@@ -230,12 +306,13 @@ def check_within_limits(trajectory: Trajectory, model: RobotModel, where: str = 
 _KINDS = {"sin_squared": {"kind", "C", "omega", "q0"},
           "sin_squared_within": {"kind", "omega", "scale", "q0"},
           "point_to_point": {"kind", "q_start", "q_goal", "fraction"},
-          "hold": {"kind", "q"}}
+          "hold": {"kind", "q"},
+          "excitation": {"kind", "q0", "harmonics", "period_s", "scale", "seed"}}
 
 
 def trajectory_from_dict(d: dict, model: RobotModel, where: str = "trajectory") -> Trajectory:
     """A trajectory from JSON (``kind`` one of sin_squared, sin_squared_within, point_to_point,
-    hold), checked against the model's limits; a missing ``q0``/``q`` is the rest configuration."""
+    hold, excitation), checked against the model's limits; a missing ``q0``/``q`` is the rest configuration."""
     if not isinstance(d, dict) or d.get("kind") not in _KINDS:
         raise InputError(f"{where}.kind", f"must be one of {sorted(_KINDS)}")
     check_keys(d, _KINDS[d["kind"]], where)
@@ -245,6 +322,10 @@ def trajectory_from_dict(d: dict, model: RobotModel, where: str = "trajectory") 
             traj = SinSquared(d.get("C"), d.get("omega"), d.get("q0", rest))
         elif d["kind"] == "sin_squared_within":
             traj = sin_squared_within(model, d.get("omega"), d.get("scale", 0.3), d.get("q0"))
+        elif d["kind"] == "excitation":
+            from .identification import excitation  # noqa: PLC0415 (identification imports this module)
+            traj = excitation(model, d.get("q0", rest), d.get("harmonics", 5), d.get("period_s", 10.0),
+                              d.get("scale", 0.8), d.get("seed", 0))
         elif d["kind"] == "point_to_point":
             traj = PointToPoint(d.get("q_start", rest), d.get("q_goal"), model.limits, d.get("fraction", 0.5))
         else:

@@ -8,7 +8,7 @@ import sys
 from shared.errors import InputError
 
 # sub-command name -> module in services.cli providing add_parser(subparsers) and run(args) -> int
-COMMANDS = ["model", "sim", "paper", "up", "deploy", "watch", "api", "bench", "adapter", "record", "controller", "plant", "resume", "view"]
+COMMANDS = ["model", "sim", "paper", "up", "deploy", "watch", "api", "bench", "adapter", "record", "controller", "plant", "resume", "view", "identify"]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,694 @@
+"""Identification of a robot from its recorded joint states and torques, and the check of the
+premise every guarantee rests on: the true robot lies in the interval box (pure numerics, no I/O).
+
+- The linear parameters: Pinocchio's joint-torque regressor Y(q, qd, qdd) (10 standard inertial
+  parameters per link), the armature (qdd_i), viscous and Coulomb friction (qd_i, sign qd_i); the
+  Panda's sigmoid friction (Gaz et al. 2019) is nonlinear in its parameters.
+- Base parameters: QR with column pivoting of the regressor stacked over random states (Gautier
+  1990): the independent columns P1, and b = pi_P1 + beta pi_P2 with beta = R11^-1 R12.
+- ``excitation``: a finite Fourier series per joint (Swevers et al. 1997) whose coefficients a seeded
+  L-BFGS-B search chooses to minimise the condition number of the column-scaled base regressor.
+- ``identify``: zero-phase low-pass (filtfilt) of q and of the torque, qd and qdd by central
+  differences, weighted least squares on the base parameters (weights: the per-joint residual noise),
+  the sigmoid friction by scipy.optimize.least_squares, the covariance by Newey-West (the filtered
+  residuals are correlated in time), 95 % intervals from it.
+- ``conformance``: per sample, whether tau - tau_0(q, qd, qdd) lies in the enclosure [Phi_ID] of the
+  deployment's bound (eq. 12, y = qdd), and which module parameter best explains a departure.
+- ``proposal``: an uncertainty side file widened where the data lies outside, tightened where the
+  intervals sit well inside.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+import pinocchio as pin
+import scipy.linalg
+import scipy.optimize
+import scipy.signal
+import scipy.special
+
+from .bounds import make_bound
+from .control import ControlSettings
+from .dynamics import inverse_dynamics, pinocchio_model
+from .errors import InputError
+from .inertia import INERTIA_ORDER
+from .library import INERTIA_KEYS, GazSigmoid, ModuleLibrary, ViscousCoulomb, make_library, UncertaintySpec
+from .model import RobotModel, build_model
+from .trajectory import FourierSeries, fourier_within
+
+PIN_NAMES = ("m", "mx", "my", "mz", "Ixx", "Ixy", "Iyy", "Ixz", "Iyz", "Izz")
+STRUCTURE_SAMPLES = 64  # random states whose stacked regressor gives the base parameters
+RANK_TOLERANCE = 1e-8  # |R_ii| / |R_00| below this: a dependent column
+CONDITION_LIMIT = 1e3  # above this the recording does not excite the base parameters enough
+MIN_DURATION_S = 5.0  # a shorter recording is refused
+CUTOFF_HZ = 5.0  # the zero-phase low-pass of q and tau
+FIT_RATE_HZ = 50.0  # the filtered signals are fitted at this rate (10x the cut-off)
+NW_LAGS_S = 1.0  # Newey-West window: beyond the filtered residuals' correlation time
+COULOMB_MIN_SPEED = 0.2  # rad/s: rows of a Coulomb joint slower than this are not fitted
+WELL_EXCITED = 0.005  # a base parameter whose CI half-width is below this fraction of its value
+Z95 = 1.959963984540054
+EXCITATION_SAMPLES = 48  # states per period the excitation's condition number is taken over
+EXCITATION_EVALUATIONS = 400
+
+
+# ---------------------------------------------------------------------------------------------
+# The linear parameters and their regressor
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class Parameters:
+    """The linear parameters of a model: names, module, nominal, box; the sigmoid joints apart."""
+
+    names: tuple[str, ...]
+    modules: tuple[str, ...]  # the module each parameter belongs to (its joint's)
+    nominal: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    viscous: np.ndarray  # joints with viscous-Coulomb friction (two columns each, after the armature)
+    sigmoid: np.ndarray  # joints with sigmoid friction (nonlinear, fitted apart)
+    sigmoid_nominal: np.ndarray  # (k, 3)
+    sigmoid_lo: np.ndarray
+    sigmoid_hi: np.ndarray
+
+
+def parameters(model: RobotModel) -> Parameters:
+    n = model.dof
+    names = [f"{j}.{p}" for j in model.joint_names for p in PIN_NAMES] + [f"{j}.armature" for j in model.joint_names]
+    modules = [m for m in model.joint_modules for _ in PIN_NAMES] + list(model.joint_modules)
+    nominal = [model.inertial.nominal.reshape(-1), model.armature.nominal]
+    lo, hi = [model.inertial.box.lo.reshape(-1), model.armature.box.lo], [model.inertial.box.hi.reshape(-1),
+                                                                          model.armature.box.hi]
+    viscous, sigmoid = np.zeros(0, int), np.zeros(0, int)
+    sig = (np.zeros((0, 3)),) * 3
+    for g in model.friction:
+        if g.kind == ViscousCoulomb.kind:
+            viscous = g.joints
+            for k, what in enumerate(ViscousCoulomb.names):
+                names += [f"{model.joint_names[j]}.friction.{what}" for j in g.joints]
+                modules += [model.joint_modules[j] for j in g.joints]
+                nominal.append(g.params.nominal[:, k])
+                lo.append(g.params.box.lo[:, k])
+                hi.append(g.params.box.hi[:, k])
+        elif g.kind == GazSigmoid.kind:
+            sigmoid, sig = g.joints, (g.params.nominal, g.params.box.lo, g.params.box.hi)
+    assert len(names) == 11 * n + 2 * viscous.size
+    return Parameters(tuple(names), tuple(modules), np.concatenate(nominal), np.concatenate(lo), np.concatenate(hi),
+                      viscous, sigmoid, *sig)
+
+
+def regressor(pm: pin.Model, data: pin.Data, params: Parameters, q, qd, qdd) -> np.ndarray:
+    """(k n, p) the linear parameters' regressor stacked over k states (rows joint-major within a state):
+    tau = W p (eq. 4 is linear in the standard parameters, the armature and viscous-Coulomb friction)."""
+    q, qd, qdd = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (q, qd, qdd))
+    k, n = q.shape
+    p = len(params.names)
+    W = np.zeros((k, n, p))
+    for s in range(k):
+        W[s, :, :10 * n] = pin.computeJointTorqueRegressor(pm, data, q[s], qd[s], qdd[s])
+    idx = np.arange(n)
+    W[:, idx, 10 * n + idx] = qdd
+    v = params.viscous
+    if v.size:
+        W[:, v, 11 * n + np.arange(v.size)] = qd[:, v]
+        W[:, v, 11 * n + v.size + np.arange(v.size)] = np.sign(qd[:, v])
+    return W.reshape(k * n, p)
+
+
+@dataclass(frozen=True, eq=False)
+class Base:
+    """The identifiable combinations b = K p of the linear parameters (K: rank x p)."""
+
+    K: np.ndarray
+    independent: np.ndarray  # the pivot column of each base parameter
+    names: tuple[str, ...]  # each named after its pivot column
+    modules: tuple[str, ...]
+
+
+def random_states(model: RobotModel, count: int, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    lim = model.limits
+    rng = np.random.default_rng(seed)
+    lo = np.where(np.isfinite(lim.position_lower), lim.position_lower, -math.pi)
+    hi = np.where(np.isfinite(lim.position_upper), lim.position_upper, math.pi)
+    acc = np.where(np.isfinite(lim.acceleration), lim.acceleration, 10.0)
+    shape = (count, model.dof)
+    return (rng.uniform(lo, hi, shape), rng.uniform(-1, 1, shape) * lim.velocity, rng.uniform(-1, 1, shape) * acc)
+
+
+@lru_cache(maxsize=16)
+def base_of(model: RobotModel) -> Base:
+    """The base parameters of ``model``'s structure (QR with pivoting of the stacked regressor)."""
+    params = parameters(model)
+    pm = pinocchio_model(model)
+    W = regressor(pm, pm.createData(), params, *random_states(model, STRUCTURE_SAMPLES, 12345))
+    norms = np.linalg.norm(W, axis=0)
+    W = W / np.maximum(norms, 1e-300)  # scale-free pivoting
+    _, R, P = scipy.linalg.qr(W, mode="economic", pivoting=True)
+    diag = np.abs(np.diag(R))
+    r = int(np.sum(diag > RANK_TOLERANCE * diag[0]))
+    beta = scipy.linalg.solve_triangular(R[:r, :r], R[:r, r:])
+    K = np.zeros((r, W.shape[1]))
+    K[np.arange(r), P[:r]] = 1.0
+    # beta relates the scaled columns: back to the parameters' own units
+    K[:, P[r:]] = beta * norms[P[r:]][None, :] / np.maximum(norms[P[:r]], 1e-300)[:, None]
+    K[np.abs(K) < 1e-10] = 0.0
+    return Base(K, P[:r], tuple(params.names[c] for c in P[:r]), tuple(params.modules[c] for c in P[:r]))
+
+
+def base_interval(base: Base, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The declared interval of each base parameter: the image K [p] of the box (interval product)."""
+    mid, rad = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    c, r = base.K @ mid, np.abs(base.K) @ rad
+    return c - r, c + r
+
+
+def condition_number(W_base: np.ndarray) -> float:
+    """2-norm condition number of the base regressor with unit-norm columns."""
+    norms = np.linalg.norm(W_base, axis=0)
+    if np.any(norms == 0):
+        return math.inf
+    s = np.linalg.svd(W_base / norms, compute_uv=False)
+    return float(s[0] / s[-1]) if s[-1] > 0 else math.inf
+
+
+# ---------------------------------------------------------------------------------------------
+# The excitation trajectory
+# ---------------------------------------------------------------------------------------------
+def _shape(x: np.ndarray, n: int, harmonics: int) -> tuple[np.ndarray, np.ndarray]:
+    """Free coefficients (harmonics >= 2) -> (a, b) with sum a = 0 and sum l b = 0 (at rest at t = 0)."""
+    free = x.reshape(2, n, harmonics - 1)
+    ls = np.arange(2, harmonics + 1)
+    a = np.concatenate([-free[0].sum(axis=1, keepdims=True), free[0]], axis=1)
+    b = np.concatenate([-(free[1] * ls).sum(axis=1, keepdims=True), free[1]], axis=1)
+    return a, b
+
+
+@lru_cache(maxsize=16)
+def excitation_shape(model: RobotModel, harmonics: int, period: float, scale: float, seed: int):
+    """(a, b, condition number) of the optimised series, scaled from the middle of the joint ranges."""
+    n = model.dof
+    params, base = parameters(model), base_of(model)
+    pm = pinocchio_model(model)
+    data = pm.createData()
+    lim = model.limits
+    middle = np.where(np.isfinite(lim.position_lower + lim.position_upper),
+                      0.5 * (lim.position_lower + lim.position_upper), 0.0)
+    ts = np.arange(EXCITATION_SAMPLES) * (period / EXCITATION_SAMPLES)
+
+    def series(x):
+        a, b = _shape(x, n, harmonics)
+        return fourier_within(model, a, b, period, middle, scale)
+
+    def cost(x):
+        r = series(x).sample_many(ts)
+        c = condition_number(regressor(pm, data, params, r.q, r.qd, r.qdd)[:, base.independent])
+        return math.log(c) if math.isfinite(c) else 50.0
+
+    x0 = np.random.default_rng(seed).standard_normal(2 * n * (harmonics - 1))
+    best = scipy.optimize.minimize(cost, x0, method="L-BFGS-B",
+                                   options={"maxfun": EXCITATION_EVALUATIONS, "eps": 1e-4})
+    x = best.x if best.fun < cost(x0) else x0
+    a, b = _shape(x, n, harmonics)  # fourier_within scales each joint: the shape's size does not matter
+    return a, b, math.exp(cost(x))
+
+
+def excitation(model: RobotModel, q0, harmonics=5, period_s=10.0, scale=0.8, seed=0) -> FourierSeries:
+    """The named trajectory ``excitation``: the optimised Fourier series from ``q0``, each joint within
+    ``scale`` of its position range, velocity and acceleration limits."""
+    if isinstance(harmonics, bool) or not isinstance(harmonics, int) or not 2 <= harmonics <= 10:
+        raise InputError("trajectory.harmonics", f"must be an integer in 2..10, got {harmonics!r}")
+    if not isinstance(period_s, (int, float)) or not 1.0 <= period_s <= 120.0:
+        raise InputError("trajectory.period_s", f"must be in [1, 120] s, got {period_s!r}")
+    if not isinstance(scale, (int, float)) or not 0.0 < scale <= 1.0:
+        raise InputError("trajectory.scale", f"must be in (0, 1], got {scale!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError("trajectory.seed", f"must be a non-negative integer, got {seed!r}")
+    a, b, _ = excitation_shape(model, harmonics, float(period_s), float(scale), seed)
+    return fourier_within(model, a, b, float(period_s), q0, float(scale))
+
+
+# ---------------------------------------------------------------------------------------------
+# Identification from recorded states and torques
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class Signals:
+    """The recording low-passed without phase (filtfilt), edges trimmed: (k, n) each, at ``rate_hz``."""
+
+    t: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    qdd: np.ndarray
+    tau: np.ndarray
+    rate_hz: float
+
+
+def filtered(t, q, tau, rate_hz: float, cutoff_hz: float = CUTOFF_HZ) -> Signals:
+    """q and the torque through one zero-phase Butterworth low-pass (the same for both, so that the
+    regressor and the torque see the same filter), qd and qdd by central differences of the filtered
+    q. Each command acts over the period after its state: the torque at a state's time is the mean of
+    the command before and its own. Half a second is trimmed at both ends (the filter's edges)."""
+    q, tau = np.asarray(q, dtype=float), np.asarray(tau, dtype=float)
+    centred = np.concatenate([tau[:1], 0.5 * (tau[1:] + tau[:-1])])
+    b, a = scipy.signal.butter(4, cutoff_hz / (0.5 * rate_hz))
+    q_f = scipy.signal.filtfilt(b, a, q, axis=0)
+    tau_f = scipy.signal.filtfilt(b, a, centred, axis=0)
+    dt = 1.0 / rate_hz
+    qd = np.gradient(q_f, dt, axis=0)
+    qdd = np.gradient(qd, dt, axis=0)
+    trim = int(round(0.5 * rate_hz))
+    keep = slice(trim, q.shape[0] - trim)
+    return Signals(np.asarray(t, dtype=float)[keep], q_f[keep], qd[keep], qdd[keep], tau_f[keep], rate_hz)
+
+
+@dataclass(frozen=True, eq=False)
+class Identified:
+    """Estimates of the base parameters (and the sigmoid friction), their covariance and 95 % intervals,
+    beside the declared intervals of the model's box."""
+
+    model: RobotModel
+    base: Base
+    estimate: np.ndarray  # (r,)
+    covariance: np.ndarray  # (r + 3 k, r + 3 k): base parameters, then the sigmoid's (phi1, phi2, phi3) per joint
+    declared_lo: np.ndarray
+    declared_hi: np.ndarray
+    nominal: np.ndarray  # (r,) the model's nominal base parameters
+    sigmoid: np.ndarray  # (k, 3) estimates for the sigmoid joints
+    condition: float
+    noise: np.ndarray  # (n,) N m, residual standard deviation per joint
+    samples: int  # states fitted
+    signals: Signals
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.diag(self.covariance))
+
+    @property
+    def ci_lo(self) -> np.ndarray:
+        return self.estimate - Z95 * self.std[:self.estimate.size]
+
+    @property
+    def ci_hi(self) -> np.ndarray:
+        return self.estimate + Z95 * self.std[:self.estimate.size]
+
+    @property
+    def well_excited(self) -> np.ndarray:
+        """(r,) bool: the 95 % interval's half-width is below WELL_EXCITED of the estimate."""
+        return Z95 * self.std[:self.estimate.size] < WELL_EXCITED * np.abs(self.estimate)
+
+
+def _sigmoid_and_jacobian(phi: np.ndarray, qd: np.ndarray):
+    """tau_f (m, k) of the Gaz sigmoid at velocities qd (m, k) and its derivatives (m, k, 3) in phi (k, 3)."""
+    p1, p2, p3 = phi[:, 0], phi[:, 1], phi[:, 2]
+    s1 = scipy.special.expit(p2 * (qd + p3))
+    s0 = scipy.special.expit(p2 * p3)
+    f = p1 * (s1 - s0)
+    d1, d0 = s1 * (1 - s1), s0 * (1 - s0)
+    J = np.stack([s1 - s0, p1 * (d1 * (qd + p3) - d0 * p3), p1 * p2 * (d1 - d0)], axis=-1)
+    return f, J
+
+
+def _newey_west(J: np.ndarray, r: np.ndarray, per_sample: int, lags: int) -> np.ndarray:
+    """The covariance of a least-squares solution with rows (samples x per_sample) whose residuals are
+    correlated over up to ``lags`` samples (Newey & West 1987, Bartlett weights)."""
+    G = (J * r[:, None]).reshape(-1, per_sample, J.shape[1]).sum(axis=1)  # per-sample scores
+    S = G.T @ G
+    for lag in range(1, lags + 1):
+        C = G[lag:].T @ G[:-lag]
+        S += (1.0 - lag / (lags + 1.0)) * (C + C.T)
+    A_inv = np.linalg.pinv(J.T @ J)
+    return A_inv @ S @ A_inv
+
+
+def identify(model: RobotModel, signals: Signals, condition_limit: float = CONDITION_LIMIT) -> Identified:
+    """Weighted least squares of the base parameters (and the sigmoid friction) on the filtered signals
+    at FIT_RATE_HZ; InputError if they are too short or do not excite the base parameters enough."""
+    n = model.dof
+    if signals.q.ndim != 2 or signals.q.shape[1] != n:
+        raise InputError("recording", f"states of {signals.q.shape[-1]} joints, the model {model.name!r} has {n}")
+    duration = signals.t.size / signals.rate_hz
+    if duration < MIN_DURATION_S:
+        raise InputError("recording", f"{duration:.3g} s of states and commands after filtering; identification "
+                                      f"needs at least {MIN_DURATION_S:g} s")
+    params, base = parameters(model), base_of(model)
+    pm = pinocchio_model(model)
+    data = pm.createData()
+    step = max(1, int(round(signals.rate_hz / FIT_RATE_HZ)))
+    q, qd, qdd, tau = (x[::step] for x in (signals.q, signals.qd, signals.qdd, signals.tau))
+    m = q.shape[0]
+    Wb = regressor(pm, data, params, q, qd, qdd)[:, base.independent]
+    y = tau.reshape(-1)
+    weight = np.ones((m, n))
+    coulomb = params.viscous  # near a reversal Coulomb friction is stiction (MuJoCo's frictionloss too)
+    weight[:, coulomb] = np.abs(qd[:, coulomb]) >= COULOMB_MIN_SPEED
+    w = weight.reshape(-1)
+    condition = condition_number(Wb[w > 0])
+    if not condition <= condition_limit:
+        raise InputError("recording excitation", f"the base regressor's condition number is {condition:.3g}, above "
+                                                 f"the limit {condition_limit:g}: the motion does not excite the "
+                                                 "robot's parameters; record the named trajectory 'excitation'")
+    sig = params.sigmoid
+    phi = params.sigmoid_nominal.copy()
+
+    def residual_and_jacobian(theta):
+        b, phi_ = theta[:Wb.shape[1]], theta[Wb.shape[1]:].reshape(-1, 3)
+        pred = (Wb @ b).reshape(m, n)
+        J = np.zeros((m, n, theta.size))
+        J[:, :, :Wb.shape[1]] = Wb.reshape(m, n, -1)
+        if sig.size:
+            f, Jf = _sigmoid_and_jacobian(phi_, qd[:, sig])
+            pred[:, sig] += f
+            for k, j in enumerate(sig):
+                J[:, j, Wb.shape[1] + 3 * k:Wb.shape[1] + 3 * k + 3] = Jf[:, k]
+        return (pred - tau).reshape(-1), J.reshape(m * n, -1)
+
+    # first pass: ordinary least squares (sigmoid at nominal) for the per-joint noise
+    f0 = np.zeros((m, n))
+    if sig.size:
+        f0[:, sig] = _sigmoid_and_jacobian(phi, qd[:, sig])[0]
+    b0 = np.linalg.lstsq(Wb[w > 0], (y - f0.reshape(-1))[w > 0], rcond=None)[0]
+    theta = np.concatenate([b0, phi.reshape(-1)])
+    for _ in range(2):  # weights from the residuals, then the fit again with them
+        r, _ = residual_and_jacobian(theta)
+        noise = np.sqrt(np.sum((r.reshape(m, n) ** 2) * weight, axis=0) / np.maximum(weight.sum(axis=0), 1))
+        rw = np.repeat(1.0 / np.maximum(noise, 1e-12)[None, :], m, axis=0).reshape(-1) * w
+        if sig.size:
+            sol = scipy.optimize.least_squares(lambda th: residual_and_jacobian(th)[0] * rw, theta,
+                                               jac=lambda th: residual_and_jacobian(th)[1] * rw[:, None],
+                                               method="trf", x_scale="jac")
+            theta = sol.x
+        else:
+            theta = np.linalg.lstsq(Wb * rw[:, None], y * rw, rcond=None)[0]
+    r, J = residual_and_jacobian(theta)
+    lags = max(1, int(round(NW_LAGS_S * signals.rate_hz / step)))
+    cov = _newey_west(J * rw[:, None], r * rw, n, lags)
+    rb = Wb.shape[1]
+    lo, hi = base_interval(base, params.lo, params.hi)
+    return Identified(model, base, theta[:rb], cov, lo, hi, base.K @ params.nominal, theta[rb:].reshape(-1, 3),
+                      condition, noise, m, signals)
+
+
+# ---------------------------------------------------------------------------------------------
+# Conformance: the recorded torque against the enclosure rho is computed from
+# ---------------------------------------------------------------------------------------------
+def deployment_bound(model: RobotModel, settings: ControlSettings):
+    """The bound a deployment of ``settings`` computes rho with (as shared.control.make_deployment)."""
+    disturbance = np.broadcast_to(np.asarray(settings.disturbance_bound, dtype=float), (model.dof,))
+    return make_bound(model, settings.bound_method, disturbance, settings.velocity_noise_sigmas * settings.sigma_qd)
+
+
+@dataclass(frozen=True, eq=False)
+class Conformance:
+    """Per sample and joint, whether tau - tau_0(q, qd, qdd) left [Phi_ID] (eq. 12 at y = qdd)."""
+
+    outside: np.ndarray  # (k, n) bool
+    excess: np.ndarray  # (k, n) N m beyond the enclosure (0 inside)
+    rho_norm: np.ndarray  # (k,) ||rho|| of eq. 11 at the samples
+
+    @property
+    def fraction(self) -> np.ndarray:
+        return self.outside.mean(axis=0) if self.outside.size else np.zeros(self.outside.shape[1])
+
+
+def conformance(model: RobotModel, settings: ControlSettings, signals: Signals, bound=None) -> Conformance:
+    """The enclosure check at every sample of ``signals``."""
+    bound = deployment_bound(model, settings) if bound is None else bound
+    pm = pinocchio_model(model)
+    data = pm.createData()
+    k, n = signals.q.shape
+    excess, rho = np.zeros((k, n)), np.zeros(k)
+    for s in range(k):
+        q, qd, qdd = signals.q[s], signals.qd[s], signals.qdd[s]
+        w = signals.tau[s] - inverse_dynamics(pm, data, model, q, qd, qdd)
+        lower, upper = bound.phi(q, qd, qdd)
+        excess[s] = np.maximum(lower - w, 0.0) + np.maximum(w - upper, 0.0)
+        rho[s] = math.hypot(*np.maximum(-lower, upper).tolist())
+    return Conformance(excess > 0, excess, rho)
+
+
+def windows_outside(conf: Conformance, rate_hz: float, window_s: float) -> tuple[int, int]:
+    """(windows with any sample outside, windows) over consecutive windows of ``window_s``."""
+    size = max(1, int(round(window_s * rate_hz)))
+    count = conf.outside.shape[0] // size
+    if count == 0:
+        return 0, 0
+    return int(conf.outside[:count * size].reshape(count, size, -1).any(axis=(1, 2)).sum()), count
+
+
+# ---------------------------------------------------------------------------------------------
+# Module parameters: which one explains a departure, and the proposed side file
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class ModuleParameter:
+    """One parameter of the uncertainty side file (``<body>.mass``, ``<joint>.friction.viscous``, ...)."""
+
+    module: str
+    key: str
+    nominal: float
+    lo: float
+    hi: float
+    direction: np.ndarray  # d(linear parameters)/d(this), (p,); zeros for the sigmoid's
+    sigmoid: tuple[int, int] | None = None  # (row, column) of Identified.sigmoid
+
+
+def _with_value(library: ModuleLibrary, module_id: str, key: str, value: float) -> ModuleLibrary:
+    from dataclasses import replace  # noqa: PLC0415
+    module = library.modules[module_id]
+    name, _, what = key.partition(".")
+    bodies, joints = list(module.bodies), list(module.joints)
+    for i, b in enumerate(bodies):
+        if b.id == name:
+            if what == "mass":
+                bodies[i] = replace(b, mass=b.mass.with_nominal(value))
+            elif what.startswith("com."):
+                c = b.com.nominal.copy()
+                c["xyz".index(what[-1])] = value
+                bodies[i] = replace(b, com=b.com.with_nominal(c))
+            else:
+                I = b.inertia.nominal.copy()
+                a, c = ("xyz".index(what[-2]), "xyz".index(what[-1]))
+                I[a, c] = I[c, a] = value
+                bodies[i] = replace(b, inertia=b.inertia.with_nominal(I))
+    for i, j in enumerate(joints):
+        if j.id == name:
+            if what == "motor_inertia":
+                joints[i] = replace(j, motor_inertia=j.motor_inertia.with_nominal(value))
+    modules = dict(library.modules)
+    modules[module_id] = replace(module, bodies=tuple(bodies), joints=tuple(joints))
+    return replace(library, modules=modules)
+
+
+def module_parameters(assembly, library: ModuleLibrary, model: RobotModel, inertial: bool = True) -> list[ModuleParameter]:
+    """Every parameter the side file bounds, of the modules of ``assembly``, with its effect on the
+    model's linear parameters (a finite difference of the model built with it moved); ``inertial``
+    false: the friction parameters only."""
+    p0 = parameters(model)
+    out = []
+    n = model.dof
+    joint_index = 0
+    seen = set()
+    for mid in assembly.modules:
+        module = library.modules[mid]
+        first = mid not in seen
+        seen.add(mid)
+        for j in module.joints:
+            jx = joint_index
+            joint_index += 1
+            if not first:
+                continue
+            for k, what in enumerate(("viscous", "coulomb") if j.friction_kind == ViscousCoulomb.kind else ()):
+                d = np.zeros(p0.nominal.size)
+                pos = list(p0.viscous).index(jx)
+                d[11 * n + k * p0.viscous.size + pos] = 1.0
+                out.append(ModuleParameter(mid, f"{j.id}.friction.{what}", float(j.friction.nominal[k]),
+                                           float(j.friction.box.lo[k]), float(j.friction.box.hi[k]), d))
+            if j.friction_kind == GazSigmoid.kind:
+                row = list(p0.sigmoid).index(jx)
+                for k, what in enumerate(GazSigmoid.names):
+                    out.append(ModuleParameter(mid, f"{j.id}.friction.{what}", float(j.friction.nominal[k]),
+                                               float(j.friction.box.lo[k]), float(j.friction.box.hi[k]),
+                                               np.zeros(p0.nominal.size), (row, k)))
+        if not first or not inertial:
+            continue
+        entries = [(b.id, "mass", float(b.mass.nominal), b.mass.box.lo, b.mass.box.hi) for b in module.bodies]
+        entries += [(b.id, f"com.{ax}", float(b.com.nominal[k]), b.com.box.lo[k], b.com.box.hi[k])
+                    for b in module.bodies for k, ax in enumerate("xyz")]
+        entries += [(b.id, f"inertia.{key}", float(b.inertia.nominal["xyz".index(key[0]), "xyz".index(key[1])]),
+                     b.inertia.box.lo["xyz".index(key[0]), "xyz".index(key[1])],
+                     b.inertia.box.hi["xyz".index(key[0]), "xyz".index(key[1])])
+                    for b in module.bodies for key in INERTIA_KEYS]
+        entries += [(j.id, "motor_inertia", float(j.motor_inertia.nominal), j.motor_inertia.box.lo,
+                     j.motor_inertia.box.hi) for j in module.joints]
+        for name, what, value, lo, hi in entries:
+            h = max(1e-4 * abs(value), 1e-6)
+            moved = parameters(build_model(assembly, _with_value(library, mid, f"{name}.{what}", value + h))).nominal
+            d = (moved - p0.nominal) / h
+            if np.any(d):
+                out.append(ModuleParameter(mid, f"{name}.{what}", value, float(lo), float(hi), d))
+    return out
+
+
+@dataclass(frozen=True)
+class Fault:
+    """The module parameter that alone best explains the departure of the estimates from the nominal."""
+
+    module: str
+    parameter: str
+    estimate: float
+    std: float
+    lo: float
+    hi: float
+    outside_half_widths: float  # how far the estimate lies outside [lo, hi], in half-widths (0: inside)
+    explained: float  # fraction of the departure's chi-square it explains alone
+
+
+def _outside(value: float, lo: float, hi: float) -> float:
+    half = 0.5 * (hi - lo)
+    beyond = max(lo - value, value - hi, 0.0)
+    return beyond / half if half > 0 else (math.inf if beyond > 0 else 0.0)
+
+
+def faults(ident: Identified, candidates: list[ModuleParameter]) -> list[Fault]:
+    """Each candidate's single-parameter explanation of the departure (weighted by the covariance),
+    best first: the ones explaining at least half as much as the best, by how far outside they lie."""
+    r = ident.estimate.size
+    delta = ident.estimate - ident.nominal
+    info = np.linalg.pinv(ident.covariance[:r, :r])
+    total = float(delta @ info @ delta)
+    out = []
+    for c in candidates:
+        if c.sigmoid is not None:
+            row, k = c.sigmoid
+            idx = r + 3 * row + k
+            est, std = float(ident.sigmoid[row, k]), float(ident.std[idx])
+            explained = ((est - c.nominal) / std) ** 2 / max(total + ((est - c.nominal) / std) ** 2, 1e-300)
+        else:
+            D = ident.base.K @ c.direction
+            v = float(D @ info @ D)
+            if v <= 0:
+                continue
+            s = float(D @ info @ delta)
+            est, std, explained = c.nominal + s / v, 1.0 / math.sqrt(v), (s * s / v) / max(total, 1e-300)
+        out.append(Fault(c.module, c.key, est, std, c.lo, c.hi, _outside(est, c.lo, c.hi), explained))
+    best = max((f.explained for f in out), default=0.0)
+    strong = sorted((f for f in out if f.explained >= 0.5 * best), key=lambda f: -f.outside_half_widths)
+    return strong + sorted((f for f in out if f.explained < 0.5 * best), key=lambda f: -f.explained)
+
+
+def base_outside(ident: Identified, lo: np.ndarray, hi: np.ndarray, factor: float = 1.0) -> np.ndarray:
+    """(r,) bool: the 95 % interval (times ``factor``) is not inside the declared [lo, hi]."""
+    half = factor * Z95 * ident.std[:ident.estimate.size]
+    return (ident.estimate - half < lo) | (ident.estimate + half > hi)
+
+
+def base_excluded(ident: Identified, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(r,) bool: the data excludes the declared interval (the 95 % interval does not meet [lo, hi])."""
+    return (ident.ci_hi < lo) | (ident.ci_lo > hi)
+
+
+TIGHTEN_GRID = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2)  # factors tried on the relative bounds, largest first
+TIGHTEN_MARGIN = 2.0  # the 95 % intervals, this many times as wide, must stay inside the tightened box
+WIDEN_MARGIN = 3.0  # a widened interval reaches the estimate +- this many standard errors (and 10 % more)
+WIDEN_ROUNDS = 6
+_SCALED = ("mass", "inertia", "com", "motor_inertia")
+
+
+def _scaled(spec: dict, factor: float) -> dict:
+    out = {**spec, "relative": {c: (v * factor if c in _SCALED else v) for c, v in spec["relative"].items()},
+           "com_floor_m": spec.get("com_floor_m", 0.0) * factor, "modules": {}}
+    for mid, ov in spec.get("modules", {}).items():
+        out["modules"][mid] = {**ov, "relative": {c: (v * factor if c in _SCALED else v)
+                                                  for c, v in ov.get("relative", {}).items()},
+                               "com_floor_m": ov.get("com_floor_m", 0.0) * factor}
+    return out
+
+
+def _set_absolute(spec: dict, module: str, key: str, lo: float, hi: float) -> dict:
+    modules = {m: dict(ov) for m, ov in spec.get("modules", {}).items()}
+    entry = modules.setdefault(module, {})
+    entry["absolute"] = {**entry.get("absolute", {}), key: [float(lo), float(hi)]}
+    return {**spec, "modules": modules}
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """An uncertainty side file (the body of PUT /libraries/{library}/uncertainty) and why it changed."""
+
+    uncertainty: dict
+    changes: list = field(default_factory=list)  # {"module", "parameter", "from", "to", "reason"}
+    still_outside: list = field(default_factory=list)  # base parameters the widening did not reach
+
+
+def propose(assembly, library: ModuleLibrary, spec: dict, ident: Identified) -> Proposal:
+    """Widen, one module parameter at a time, while a base parameter's 95 % interval leaves its declared
+    interval (the parameter that best explains the departure, to its estimate +- WIDEN_MARGIN standard
+    errors); if none leaves it, tighten: the relative bounds of mass, inertia, CoM and motor inertia
+    scaled by the least factor of TIGHTEN_GRID that keeps every interval (TIGHTEN_MARGIN times as wide)
+    inside, and each friction parameter to its own interval (as wide) around the nominal."""
+    from .library import with_uncertainty  # noqa: PLC0415
+    changes, current = [], spec
+    widened = False
+    for _ in range(WIDEN_ROUNDS):
+        lib = with_uncertainty(library, current, "proposed uncertainty")
+        model = build_model(assembly, lib)
+        lo, hi = base_interval(ident.base, parameters(model).lo, parameters(model).hi)
+        sig_out = [c for c in (c for c in module_parameters(assembly, lib, model, False) if c.sigmoid is not None) if
+                   _outside(float(ident.sigmoid[c.sigmoid]), c.lo, c.hi) > 0]
+        outside = base_excluded(ident, lo, hi)
+        if not outside.any() and not sig_out:
+            break
+        widened = True
+        candidates = sig_out or module_parameters(assembly, lib, model)
+        fault = faults(ident, candidates)[0]
+        reach = WIDEN_MARGIN * fault.std + 0.1 * abs(fault.estimate - next(
+            c.nominal for c in candidates if c.key == fault.parameter and c.module == fault.module))
+        new = (min(fault.lo, fault.estimate - reach), max(fault.hi, fault.estimate + reach))
+        if fault.parameter.endswith(".mass"):
+            new = (max(new[0], 0.0), new[1])
+        changes.append({"module": fault.module, "parameter": fault.parameter, "from": [fault.lo, fault.hi],
+                        "to": list(new), "reason": f"widened: the data puts it at {fault.estimate:.6g} +- "
+                        f"{Z95 * fault.std:.3g} (95 %), {fault.outside_half_widths:.3g} half-widths outside its "
+                        f"interval; alone it explains {100 * fault.explained:.3g} % of the departure from the "
+                        f"nominal model ({int(outside.sum())} base parameter(s) outside their declared intervals)"})
+        current = _set_absolute(current, fault.module, fault.parameter, *new)
+    else:
+        lib = with_uncertainty(library, current, "proposed uncertainty")
+        lo, hi = base_interval(ident.base, *(lambda p: (p.lo, p.hi))(parameters(build_model(assembly, lib))))
+        return Proposal(current, changes, [ident.base.names[i] for i in np.flatnonzero(base_excluded(ident, lo, hi))])
+    if widened:
+        return Proposal(current, changes)
+    inertial = [i for i, name in enumerate(ident.base.names) if ".friction." not in name]
+    chosen = None
+    for factor in TIGHTEN_GRID:
+        model = build_model(assembly, with_uncertainty(library, _scaled(current, factor), "proposed uncertainty"))
+        lo, hi = base_interval(ident.base, parameters(model).lo, parameters(model).hi)
+        if base_outside(ident, lo, hi, TIGHTEN_MARGIN)[inertial].any():
+            break
+        chosen = factor
+    if chosen is not None:
+        changes.append({"module": "*", "parameter": "relative " + ", ".join(_SCALED), "from": current["relative"],
+                        "to": _scaled(current, chosen)["relative"],
+                        "reason": f"tightened by {chosen:g}: every inertial base parameter's 95 % interval, "
+                                  f"{TIGHTEN_MARGIN:g} times as wide, stays inside its declared interval "
+                                  f"(the next factor of {list(TIGHTEN_GRID)} does not keep them all)"})
+        current = _scaled(current, chosen)
+    lib = with_uncertainty(library, current, "proposed uncertainty")
+    model = build_model(assembly, lib)
+    for c in module_parameters(assembly, lib, model, False):
+        if c.sigmoid is not None:
+            idx = ident.estimate.size + 3 * c.sigmoid[0] + c.sigmoid[1]
+            est, std = float(ident.sigmoid[c.sigmoid]), float(ident.std[idx])
+        else:
+            rows = np.flatnonzero(ident.base.K @ c.direction)
+            if rows.size != 1 or np.count_nonzero(ident.base.K[rows[0]]) != 1:
+                continue  # not identified on its own
+            est, std = float(ident.estimate[rows[0]]), float(ident.std[rows[0]])
+        reach = TIGHTEN_MARGIN * Z95 * std
+        new = (min(c.nominal, est - reach), max(c.nominal, est + reach))
+        if new[0] > c.lo or new[1] < c.hi:
+            new = (max(new[0], c.lo), min(new[1], c.hi))
+            changes.append({"module": c.module, "parameter": c.key, "from": [c.lo, c.hi], "to": list(new),
+                            "reason": f"tightened: the data puts it at {est:.6g} +- {Z95 * std:.3g} (95 %); the new "
+                                      f"interval holds the nominal and {TIGHTEN_MARGIN:g} times that interval"})
+            current = _set_absolute(current, c.module, c.key, *new)
+    return Proposal(current, changes)
