@@ -478,9 +478,11 @@ def _with_value(library: ModuleLibrary, module_id: str, key: str, value: float) 
     return replace(library, modules=modules)
 
 
-def module_parameters(assembly, library: ModuleLibrary, model: RobotModel, inertial: bool = True) -> list[ModuleParameter]:
+def module_parameters(assembly, library: ModuleLibrary, model: RobotModel, inertial: bool = True,
+                      directions: dict | None = None) -> list[ModuleParameter]:
     """Every parameter the side file bounds, of the modules of ``assembly``, with its effect on the
-    model's linear parameters (a finite difference of the model built with it moved); ``inertial``
+    model's linear parameters (a finite difference of the model built with it moved, unless
+    ``directions`` has it by (module, key): the effect does not depend on the bounds); ``inertial``
     false: the friction parameters only."""
     p0 = parameters(model)
     out = []
@@ -520,9 +522,11 @@ def module_parameters(assembly, library: ModuleLibrary, model: RobotModel, inert
         entries += [(j.id, "motor_inertia", float(j.motor_inertia.nominal), j.motor_inertia.box.lo,
                      j.motor_inertia.box.hi) for j in module.joints]
         for name, what, value, lo, hi in entries:
-            h = max(1e-4 * abs(value), 1e-6)
-            moved = parameters(build_model(assembly, _with_value(library, mid, f"{name}.{what}", value + h))).nominal
-            d = (moved - p0.nominal) / h
+            d = None if directions is None else directions.get((mid, f"{name}.{what}"))
+            if d is None:
+                h = max(1e-4 * abs(value), 1e-6)
+                moved = parameters(build_model(assembly, _with_value(library, mid, f"{name}.{what}", value + h))).nominal
+                d = (moved - p0.nominal) / h
             if np.any(d):
                 out.append(ModuleParameter(mid, f"{name}.{what}", value, float(lo), float(hi), d))
     return out
@@ -627,7 +631,7 @@ def propose(assembly, library: ModuleLibrary, spec: dict, ident: Identified) -> 
     inside, and each friction parameter to its own interval (as wide) around the nominal."""
     from .library import with_uncertainty  # noqa: PLC0415
     changes, current = [], spec
-    widened = False
+    widened, directions = False, {}
     for _ in range(WIDEN_ROUNDS):
         lib = with_uncertainty(library, current, "proposed uncertainty")
         model = build_model(assembly, lib)
@@ -638,7 +642,8 @@ def propose(assembly, library: ModuleLibrary, spec: dict, ident: Identified) -> 
         if not outside.any() and not sig_out:
             break
         widened = True
-        candidates = sig_out or module_parameters(assembly, lib, model)
+        candidates = sig_out or module_parameters(assembly, lib, model, directions=directions)
+        directions.update({(c.module, c.key): c.direction for c in candidates})
         fault = faults(ident, candidates)[0]
         reach = WIDEN_MARGIN * fault.std + 0.1 * abs(fault.estimate - next(
             c.nominal for c in candidates if c.key == fault.parameter and c.module == fault.module))

@@ -5,7 +5,7 @@ import importlib
 import json
 
 # bench name -> module bench.<name> providing add_arguments(parser) and run(args) -> dict
-BENCHES = ["control", "loop", "soak"]
+BENCHES = ["control", "loop", "soak", "identify"]
 
 
 def add_parser(subparsers) -> None:
