@@ -16,7 +16,8 @@ from shared import identification as idn
 from shared.assembly import load_assembly
 from shared.control import ControlSettings
 from shared.dynamics import pinocchio_model
-from shared.model import build_model, friction_torque
+from shared.library import GazSigmoid
+from shared.model import build_model
 from shared.trajectory import rest_configuration
 
 
@@ -27,21 +28,23 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=0)
 
 
-def synthetic(model, seconds: float, rate: float, seed: int, sigma_q: float = 4e-4):
-    """(t, q measured, tau, the true linear parameters) along the excitation from the rest configuration."""
+def synthetic(model, seconds: float, rate: float, seed: int, true: np.ndarray | None = None, sigma_q: float = 4e-4):
+    """(t, q measured, tau) along the excitation from the rest configuration: tau = W p (Pinocchio's
+    regressor) for the linear parameters ``true`` (default: a uniform draw from the box), plus the
+    nominal sigmoid friction; q with ``sigma_q`` noise."""
     rng = np.random.default_rng(seed)
-    traj = idn.excitation(model, rest_configuration(model.limits))
-    t = np.arange(int(seconds * rate)) / rate
-    r = traj.sample_many(t)
     params = idn.parameters(model)
-    true = params.lo + rng.uniform(0, 1, params.nominal.size) * (params.hi - params.lo)
-    n = model.dof
-    inertial = true[:10 * n].reshape(n, 10)
-    pm = pinocchio_model(model, inertial=np.where(inertial[:, :1] > 0, inertial, params.nominal[:10 * n].reshape(n, 10)),
-                         armature=true[10 * n:11 * n])
+    if true is None:
+        true = params.lo + rng.uniform(0, 1, params.nominal.size) * (params.hi - params.lo)
+    r = idn.excitation(model, rest_configuration(model.limits)).sample_many(np.arange(int(seconds * rate)) / rate)
+    pm = pinocchio_model(model)
     data = pm.createData()
-    tau = np.array([pin.rnea(pm, data, q, qd, qdd) + friction_torque(model, qd) for q, qd, qdd in zip(r.q, r.qd, r.qdd)])
-    return t, r.q + sigma_q * rng.standard_normal(r.q.shape), tau
+    tau = np.concatenate([idn.regressor(pm, data, params, r.q[k:k + 4096], r.qd[k:k + 4096], r.qdd[k:k + 4096])
+                          .reshape(-1, model.dof, true.size) @ true for k in range(0, r.q.shape[0], 4096)])
+    for g in model.friction:
+        if g.kind == "sigmoid":
+            tau[:, g.joints] += GazSigmoid.evaluate(g.params.nominal, r.qd[:, g.joints])
+    return np.arange(r.q.shape[0]) / rate, r.q + sigma_q * rng.standard_normal(r.q.shape), tau
 
 
 def run(args) -> dict:

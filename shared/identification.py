@@ -19,6 +19,7 @@ premise every guarantee rests on: the true robot lies in the interval box (pure 
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -32,6 +33,7 @@ import scipy.special
 
 from .bounds import make_bound
 from .control import ControlSettings
+from .deployment import Recent
 from .dynamics import inverse_dynamics, pinocchio_model
 from .errors import InputError
 from .inertia import INERTIA_ORDER
@@ -50,6 +52,7 @@ NW_LAGS_S = 1.0  # Newey-West window: beyond the filtered residuals' correlation
 COULOMB_MIN_SPEED = 0.2  # rad/s: rows of a Coulomb joint slower than this are not fitted
 WELL_EXCITED = 0.005  # a base parameter whose CI half-width is below this fraction of its value
 Z95 = 1.959963984540054
+FAULT_SHARE = 0.9  # a fault candidate explains at least this share of what the best single parameter does
 EXCITATION_SAMPLES = 48  # states per period the excitation's condition number is taken over
 EXCITATION_EVALUATIONS = 400
 
@@ -350,6 +353,12 @@ def identify(model: RobotModel, signals: Signals, condition_limit: float = CONDI
     sig = params.sigmoid
     phi = params.sigmoid_nominal.copy()
 
+    def residual(theta):
+        pred = (Wb @ theta[:Wb.shape[1]]).reshape(m, n)
+        if sig.size:
+            pred[:, sig] += _sigmoid_and_jacobian(theta[Wb.shape[1]:].reshape(-1, 3), qd[:, sig])[0]
+        return (pred - tau).reshape(-1)
+
     def residual_and_jacobian(theta):
         b, phi_ = theta[:Wb.shape[1]], theta[Wb.shape[1]:].reshape(-1, 3)
         pred = (Wb @ b).reshape(m, n)
@@ -369,11 +378,11 @@ def identify(model: RobotModel, signals: Signals, condition_limit: float = CONDI
     b0 = np.linalg.lstsq(Wb[w > 0], (y - f0.reshape(-1))[w > 0], rcond=None)[0]
     theta = np.concatenate([b0, phi.reshape(-1)])
     for _ in range(2):  # weights from the residuals, then the fit again with them
-        r, _ = residual_and_jacobian(theta)
+        r = residual(theta)
         noise = np.sqrt(np.sum((r.reshape(m, n) ** 2) * weight, axis=0) / np.maximum(weight.sum(axis=0), 1))
         rw = np.repeat(1.0 / np.maximum(noise, 1e-12)[None, :], m, axis=0).reshape(-1) * w
         if sig.size:
-            sol = scipy.optimize.least_squares(lambda th: residual_and_jacobian(th)[0] * rw, theta,
+            sol = scipy.optimize.least_squares(lambda th: residual(th) * rw, theta,
                                                jac=lambda th: residual_and_jacobian(th)[1] * rw[:, None],
                                                method="trf", x_scale="jac")
             theta = sol.x
@@ -411,18 +420,23 @@ class Conformance:
 
 
 def conformance(model: RobotModel, settings: ControlSettings, signals: Signals, bound=None) -> Conformance:
-    """The enclosure check at every sample of ``signals``."""
+    """The enclosure check at every sample of ``signals`` (a Coulomb joint's samples slower than
+    COULOMB_MIN_SPEED are not judged: there the filtered torque smooths the friction's step)."""
     bound = deployment_bound(model, settings) if bound is None else bound
     pm = pinocchio_model(model)
     data = pm.createData()
     k, n = signals.q.shape
     excess, rho = np.zeros((k, n)), np.zeros(k)
+    coulomb = parameters(model).viscous
+    judged = np.ones((k, n), dtype=bool)  # the low-pass smooths Coulomb's step: not judged near a reversal
+    judged[:, coulomb] = np.abs(signals.qd[:, coulomb]) >= COULOMB_MIN_SPEED
     for s in range(k):
         q, qd, qdd = signals.q[s], signals.qd[s], signals.qdd[s]
         w = signals.tau[s] - inverse_dynamics(pm, data, model, q, qd, qdd)
         lower, upper = bound.phi(q, qd, qdd)
         excess[s] = np.maximum(lower - w, 0.0) + np.maximum(w - upper, 0.0)
         rho[s] = math.hypot(*np.maximum(-lower, upper).tolist())
+    excess *= judged
     return Conformance(excess > 0, excess, rho)
 
 
@@ -482,8 +496,8 @@ def module_parameters(assembly, library: ModuleLibrary, model: RobotModel, inert
                       directions: dict | None = None) -> list[ModuleParameter]:
     """Every parameter the side file bounds, of the modules of ``assembly``, with its effect on the
     model's linear parameters (a finite difference of the model built with it moved, unless
-    ``directions`` has it by (module, key): the effect does not depend on the bounds); ``inertial``
-    false: the friction parameters only."""
+    ``directions`` has it by (module, key), where it is kept: the effect does not depend on the bounds);
+    ``inertial`` false: the friction parameters only."""
     p0 = parameters(model)
     out = []
     n = model.dof
@@ -527,6 +541,8 @@ def module_parameters(assembly, library: ModuleLibrary, model: RobotModel, inert
                 h = max(1e-4 * abs(value), 1e-6)
                 moved = parameters(build_model(assembly, _with_value(library, mid, f"{name}.{what}", value + h))).nominal
                 d = (moved - p0.nominal) / h
+                if directions is not None:
+                    directions[(mid, f"{name}.{what}")] = d
             if np.any(d):
                 out.append(ModuleParameter(mid, f"{name}.{what}", value, float(lo), float(hi), d))
     return out
@@ -552,11 +568,12 @@ def _outside(value: float, lo: float, hi: float) -> float:
     return beyond / half if half > 0 else (math.inf if beyond > 0 else 0.0)
 
 
-def faults(ident: Identified, candidates: list[ModuleParameter]) -> list[Fault]:
+def faults(ident: Identified, candidates: list[ModuleParameter], delta: np.ndarray | None = None) -> list[Fault]:
     """Each candidate's single-parameter explanation of the departure (weighted by the covariance),
-    best first: the ones explaining at least half as much as the best, by how far outside they lie."""
+    best first: the ones explaining at least FAULT_SHARE as much as the best, by how far outside they lie.
+    ``delta``: the departure of the base parameters to explain (default: the estimates' from the nominal)."""
     r = ident.estimate.size
-    delta = ident.estimate - ident.nominal
+    delta = ident.estimate - ident.nominal if delta is None else delta
     info = np.linalg.pinv(ident.covariance[:r, :r])
     total = float(delta @ info @ delta)
     out = []
@@ -575,8 +592,8 @@ def faults(ident: Identified, candidates: list[ModuleParameter]) -> list[Fault]:
             est, std, explained = c.nominal + s / v, 1.0 / math.sqrt(v), (s * s / v) / max(total, 1e-300)
         out.append(Fault(c.module, c.key, est, std, c.lo, c.hi, _outside(est, c.lo, c.hi), explained))
     best = max((f.explained for f in out), default=0.0)
-    strong = sorted((f for f in out if f.explained >= 0.5 * best), key=lambda f: -f.outside_half_widths)
-    return strong + sorted((f for f in out if f.explained < 0.5 * best), key=lambda f: -f.explained)
+    strong = sorted((f for f in out if f.explained >= FAULT_SHARE * best), key=lambda f: -f.outside_half_widths)
+    return strong + sorted((f for f in out if f.explained < FAULT_SHARE * best), key=lambda f: -f.explained)
 
 
 def base_outside(ident: Identified, lo: np.ndarray, hi: np.ndarray, factor: float = 1.0) -> np.ndarray:
@@ -594,6 +611,7 @@ TIGHTEN_GRID = (0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3, 0.2)  # factors tried on the 
 TIGHTEN_MARGIN = 2.0  # the 95 % intervals, this many times as wide, must stay inside the tightened box
 WIDEN_MARGIN = 3.0  # a widened interval reaches the estimate +- this many standard errors (and 10 % more)
 WIDEN_ROUNDS = 6
+_directions = Recent(4)  # (assembly, library) -> {(module, key): d(linear parameters)/d(parameter)}
 _SCALED = ("mass", "inertia", "com", "motor_inertia")
 
 
@@ -614,68 +632,87 @@ def _set_absolute(spec: dict, module: str, key: str, lo: float, hi: float) -> di
     return {**spec, "modules": modules}
 
 
+def directions_of(assembly, library: ModuleLibrary) -> dict:
+    """The module parameters' effects found so far for this assembly and library (filled by module_parameters'
+    callers; the effect of a nominal value does not depend on the bounds)."""
+    return _directions.get_or_make((json.dumps(assembly.to_dict(), sort_keys=True), library.name), dict)
+
+
 @dataclass(frozen=True)
 class Proposal:
     """An uncertainty side file (the body of PUT /libraries/{library}/uncertainty) and why it changed."""
 
     uncertainty: dict
     changes: list = field(default_factory=list)  # {"module", "parameter", "from", "to", "reason"}
-    still_outside: list = field(default_factory=list)  # base parameters the widening did not reach
+    still_outside: list = field(default_factory=list)  # joints whose samples still leave the widened enclosure
 
 
-def propose(assembly, library: ModuleLibrary, spec: dict, ident: Identified) -> Proposal:
-    """Widen, one module parameter at a time, while a base parameter's 95 % interval leaves its declared
-    interval (the parameter that best explains the departure, to its estimate +- WIDEN_MARGIN standard
-    errors); if none leaves it, tighten: the relative bounds of mass, inertia, CoM and motor inertia
-    scaled by the least factor of TIGHTEN_GRID that keeps every interval (TIGHTEN_MARGIN times as wide)
-    inside, and each friction parameter to its own interval (as wide) around the nominal."""
+def propose(assembly, library: ModuleLibrary, spec: dict, ident: Identified, settings: ControlSettings) -> Proposal:
+    """Widen, one module parameter at a time, while samples of the recording leave the enclosure of
+    rho (the parameter that best explains what the earlier rounds left of the departure, to its
+    estimate +- WIDEN_MARGIN standard errors); if none leaves it, tighten: the relative bounds of
+    mass, inertia, CoM and motor inertia scaled by the least factor of TIGHTEN_GRID that puts no base
+    parameter's 95 % interval (TIGHTEN_MARGIN times as wide) outside its declared interval that was
+    inside before, and each friction parameter to its own interval (as wide) around the nominal."""
     from .library import with_uncertainty  # noqa: PLC0415
     changes, current = [], spec
-    widened, directions = False, {}
+    widened, exhausted = False, set()
+    directions = directions_of(assembly, library)
+    departure = ident.estimate - ident.nominal  # what the widened parameters have not explained yet
     for _ in range(WIDEN_ROUNDS):
         lib = with_uncertainty(library, current, "proposed uncertainty")
         model = build_model(assembly, lib)
-        lo, hi = base_interval(ident.base, parameters(model).lo, parameters(model).hi)
-        sig_out = [c for c in (c for c in module_parameters(assembly, lib, model, False) if c.sigmoid is not None) if
-                   _outside(float(ident.sigmoid[c.sigmoid]), c.lo, c.hi) > 0]
-        outside = base_excluded(ident, lo, hi)
-        if not outside.any() and not sig_out:
+        conf = conformance(model, settings, ident.signals)
+        if not conf.outside.any():
             break
         widened = True
+        sig_out = [c for c in module_parameters(assembly, lib, model, False)
+                   if c.sigmoid is not None and _outside(float(ident.sigmoid[c.sigmoid]), c.lo, c.hi) > 0]
         candidates = sig_out or module_parameters(assembly, lib, model, directions=directions)
-        directions.update({(c.module, c.key): c.direction for c in candidates})
-        fault = faults(ident, candidates)[0]
-        reach = WIDEN_MARGIN * fault.std + 0.1 * abs(fault.estimate - next(
-            c.nominal for c in candidates if c.key == fault.parameter and c.module == fault.module))
-        new = (min(fault.lo, fault.estimate - reach), max(fault.hi, fault.estimate + reach))
-        if fault.parameter.endswith(".mass"):
-            new = (max(new[0], 0.0), new[1])
+        fault, new = None, None
+        for f in faults(ident, [c for c in candidates if (c.module, c.key) not in exhausted], departure):
+            if f.outside_half_widths <= 0:
+                break
+            chosen = next(c for c in candidates if c.key == f.parameter and c.module == f.module)
+            reach = WIDEN_MARGIN * f.std + 0.1 * abs(f.estimate - chosen.nominal)
+            new = (min(f.lo, f.estimate - reach), max(f.hi, f.estimate + reach))
+            if f.parameter.endswith(".mass"):  # a mass stays non-negative
+                new = (max(new[0], 0.0), new[1])
+            exhausted.add((f.module, f.parameter))
+            if new != (f.lo, f.hi):
+                fault = f
+                break
+        if fault is None:  # no single parameter lies outside: widening one would not help
+            break
+        departure = departure - (ident.base.K @ chosen.direction) * (fault.estimate - chosen.nominal)  # explained
         changes.append({"module": fault.module, "parameter": fault.parameter, "from": [fault.lo, fault.hi],
-                        "to": list(new), "reason": f"widened: the data puts it at {fault.estimate:.6g} +- "
+                        "to": list(new), "reason": f"widened: {100 * conf.outside.any(axis=1).mean():.3g} % of the "
+                        f"samples leave the enclosure of rho; the data puts it at {fault.estimate:.6g} +- "
                         f"{Z95 * fault.std:.3g} (95 %), {fault.outside_half_widths:.3g} half-widths outside its "
-                        f"interval; alone it explains {100 * fault.explained:.3g} % of the departure from the "
-                        f"nominal model ({int(outside.sum())} base parameter(s) outside their declared intervals)"})
+                        f"interval; alone it explains {100 * fault.explained:.3g} % of what is left of the departure "
+                        "from the nominal model"})
         current = _set_absolute(current, fault.module, fault.parameter, *new)
-    else:
-        lib = with_uncertainty(library, current, "proposed uncertainty")
-        lo, hi = base_interval(ident.base, *(lambda p: (p.lo, p.hi))(parameters(build_model(assembly, lib))))
-        return Proposal(current, changes, [ident.base.names[i] for i in np.flatnonzero(base_excluded(ident, lo, hi))])
     if widened:
-        return Proposal(current, changes)
-    inertial = [i for i, name in enumerate(ident.base.names) if ".friction." not in name]
+        model = build_model(assembly, with_uncertainty(library, current, "proposed uncertainty"))
+        left = conformance(model, settings, ident.signals).outside
+        return Proposal(current, changes, [model.joint_names[j] for j in np.flatnonzero(left.any(axis=0))])
+    inertial = np.array([".friction." not in name for name in ident.base.names])
+    before = parameters(build_model(assembly, with_uncertainty(library, current, "proposed uncertainty")))
+    already = base_outside(ident, *base_interval(ident.base, before.lo, before.hi), TIGHTEN_MARGIN)
     chosen = None
     for factor in TIGHTEN_GRID:
         model = build_model(assembly, with_uncertainty(library, _scaled(current, factor), "proposed uncertainty"))
         lo, hi = base_interval(ident.base, parameters(model).lo, parameters(model).hi)
-        if base_outside(ident, lo, hi, TIGHTEN_MARGIN)[inertial].any():
+        if (base_outside(ident, lo, hi, TIGHTEN_MARGIN) & ~already & inertial).any():
             break
         chosen = factor
     if chosen is not None:
         changes.append({"module": "*", "parameter": "relative " + ", ".join(_SCALED), "from": current["relative"],
                         "to": _scaled(current, chosen)["relative"],
-                        "reason": f"tightened by {chosen:g}: every inertial base parameter's 95 % interval, "
-                                  f"{TIGHTEN_MARGIN:g} times as wide, stays inside its declared interval "
-                                  f"(the next factor of {list(TIGHTEN_GRID)} does not keep them all)"})
+                        "reason": f"tightened by {chosen:g}: no sample leaves the enclosure, and every inertial "
+                                  f"base parameter's 95 % interval, {TIGHTEN_MARGIN:g} times as wide, that was inside "
+                                  f"its declared interval stays inside (the next factor of {list(TIGHTEN_GRID)} "
+                                  "does not keep them all)"})
         current = _scaled(current, chosen)
     lib = with_uncertainty(library, current, "proposed uncertainty")
     model = build_model(assembly, lib)

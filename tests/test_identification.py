@@ -15,7 +15,7 @@ from shared import identification as idn
 from shared.assembly import load_assembly
 from shared.control import ControlSettings
 from shared.deployment import local_spec
-from shared.dynamics import gravity_torque, pinocchio_model
+from shared.dynamics import gravity_torque, inverse_dynamics, pinocchio_model
 from shared.errors import InputError
 from shared.messages import JointState, TorqueCommand
 from shared.model import build_model
@@ -139,3 +139,187 @@ def test_a_recording_names_its_robot_and_deployment(tmp_path):
     with pytest.raises(InputError, match="no states"):
         read_recording(path, "other")
     assert json.loads(json.dumps(deployment))["uncertainty"] is None
+
+
+# ---------------------------------------------------------------------------------------------
+# The premise checked: an undeclared payload caught, a tighter box that pays
+# ---------------------------------------------------------------------------------------------
+def _true_plant_violations(model, settings, signals, params, true, stride: int = 5) -> int:
+    """The independent check: samples where the true plant's mismatch W (p_true - p_0) (Pinocchio's
+    regressor at the vertex of the true parameters) leaves the enclosure of ``model``'s bound."""
+    bound = idn.deployment_bound(model, settings)
+    pm = pinocchio_model(model)
+    data = pm.createData()
+    count = 0
+    for k in range(0, signals.q.shape[0], stride):
+        q, qd, qdd = signals.q[k], signals.qd[k], signals.qdd[k]
+        w = idn.regressor(pm, data, params, q, qd, qdd) @ (true - params.nominal)
+        lower, upper = bound.phi(q, qd, qdd)
+        count += bool(np.any((w < lower) | (w > upper)))
+    return count
+
+
+def _with_payload(model, params, kg: float) -> np.ndarray:
+    """The linear parameters with a point payload of ``kg`` at the tool of the last link (as the plant's)."""
+    from shared.inertia import standard_parameters
+    from shared.mjcf import PAYLOAD_RADIUS_M
+    true = params.nominal.copy()
+    n = model.dof
+    true[10 * (n - 1):10 * n] += standard_parameters(model.tool_placement, kg, np.zeros(3),
+                                                     0.4 * kg * PAYLOAD_RADIUS_M ** 2 * np.eye(3))
+    return true
+
+
+def _last_link_modules(assembly, model) -> set:
+    last = list(assembly.modules).index(model.joint_modules[-1])
+    return set(assembly.modules[last:])
+
+
+def _check_payload(assembly, settings, spec, library, t, q, tau, true_of) -> dict:
+    from shared.library import with_uncertainty
+    report = analyse(assembly, settings, spec, library, t, q, tau, settings.rate_hz)
+    model = build_model(assembly, with_uncertainty(library, spec, "deployed"))
+    assert report["conformance"]["samples_outside"] > 0
+    fault = report["fault"]
+    assert fault["parameter"].endswith(".mass") and fault["module"] in _last_link_modules(assembly, model), fault
+    changes = report["proposal"]["changes"]
+    assert changes and all(c["reason"] for c in changes)
+    assert any(c["parameter"].endswith(".mass") and c["to"][1] > c["from"][1] + 1.0 for c in changes), changes
+    widened = build_model(assembly, with_uncertainty(library, report["proposal"]["uncertainty"], "proposed"))
+    params = idn.parameters(model)
+    true = true_of(model, params)
+    assert _true_plant_violations(model, settings, report["signals"], params, true) > 0
+    assert _true_plant_violations(widened, settings, report["signals"], params, true) == 0
+    return report
+
+
+def test_an_undeclared_payload_is_caught_and_the_widened_box_encloses_it_light():
+    """Synthetic data (Pinocchio's regressor is the plant): 2 kg at the tool of paper-5."""
+    from bench.identify import synthetic
+    assembly = load_assembly("paper-5")
+    _, settings, spec, library = deployment_inputs({"id": "x", "assembly": assembly.to_dict(), "settings": {},
+                                                    "plant": {}, "uncertainty": None}, None, None)
+    model = build_model(assembly)
+    true = _with_payload(model, idn.parameters(model), 2.0)
+    t, q, tau = synthetic(model, 16.0, settings.rate_hz, 0, true)
+    _check_payload(assembly, settings, spec, library, t, q, tau, lambda m, p: true)
+
+
+def _check_tightened(assembly, settings, spec, library, t, q, tau, true) -> dict:
+    from shared.library import with_uncertainty
+    report = analyse(assembly, settings, spec, library, t, q, tau, settings.rate_hz)
+    excluded = [p["parameter"] for p in report["parameters"] if p["outside"]]
+    assert report["fault"] is None and report["conformance"]["samples_outside"] == 0, (report["conformance"], excluded)
+    changes = report["proposal"]["changes"]
+    assert any(c["reason"].startswith("tightened by") for c in changes), changes
+    before, after = report["proposal"]["rho_norm_mean"]
+    assert after < 0.8 * before, (before, after)
+    tight = build_model(assembly, with_uncertainty(library, report["proposal"]["uncertainty"], "proposed"))
+    params = idn.parameters(tight)
+    assert _true_plant_violations(tight, settings, report["signals"], params, true) == 0
+    return report
+
+
+def test_a_tighter_box_pays_light():
+    """Synthetic data: the truth a fifth of the way into the box; the tightened box is smaller and
+    still holds it."""
+    from bench.identify import synthetic
+    assembly = load_assembly("paper-5")
+    _, settings, spec, library = deployment_inputs({"id": "x", "assembly": assembly.to_dict(), "settings": {},
+                                                    "plant": {}, "uncertainty": None}, None, None)
+    model = build_model(assembly)
+    params = idn.parameters(model)
+    rng = np.random.default_rng(5)
+    true = params.nominal + 0.2 * rng.uniform(-1, 1, params.nominal.size) * 0.5 * (params.hi - params.lo)
+    t, q, tau = synthetic(model, 16.0, settings.rate_hz, 1, true)
+    _check_tightened(assembly, settings, spec, library, t, q, tau, true)
+
+
+# ---------------------------------------------------------------------------------------------
+# The same on the MuJoCo plant (slow)
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_an_undeclared_payload_is_caught_on_the_mujoco_plant(tmp_path):
+    path, plant = _recording(tmp_path, "paper-5", "excitation", 20.0, {"payload_kg": 2.0})
+    robot, deployment, t, q, tau = read_recording(path, None)
+    assembly, settings, spec, library = deployment_inputs(deployment, None, None)
+    # the plant's true parameters with its payload at the tool
+    _check_payload(assembly, settings, spec, library, t, q, tau,
+                   lambda model, params: _with_payload(model, idn.parameters(plant.true_model), 2.0))
+
+
+@pytest.mark.slow
+def test_a_tighter_box_pays_on_the_mujoco_plant(tmp_path):
+    """The truth well inside (model error uniform within 1 %, the box +-5 %): the tightened file reduces
+    ||rho||, the robust RMS error in a re-run, and still holds the true plant."""
+    from shared.library import ModelErrorSpec, with_uncertainty
+    from shared.simulation import metrics
+    error = ModelErrorSpec(0.01, 0.01, 0.005, 0.01, 0.01, "uniform")
+    path, plant = _recording(tmp_path, "paper-5", "excitation", 20.0, {"model_error": error})
+    robot, deployment, t, q, tau = read_recording(path, None)
+    assembly, settings, spec, library = deployment_inputs(deployment, None, None)
+    report = _check_tightened(assembly, settings, spec, library, t, q, tau,
+                              idn.parameters(plant.true_model).nominal)
+    sc = load_scenario("excitation")
+    plant_spec = dataclasses.replace(sc.plant, model_error=error)
+    rms = []
+    for lib in (library, with_uncertainty(library, report["proposal"]["uncertainty"], "proposed")):
+        result = run(assembly, plant_spec, sc.control, sc.trajectory_for(assembly), 20.0, "robust", library=lib)
+        rms.append(metrics(result)["rms_error_rad"])
+    assert rms[1] < rms[0], rms
+
+
+@pytest.mark.slow
+def test_confidence_intervals_cover_the_truth_over_seeds(tmp_path):
+    """Over 20 seeds of paper-5 (the scenario's model error), the fraction of base parameters whose
+    95 % interval holds the true value."""
+    covered, total = 0, 0
+    for seed in range(20):
+        path, plant = _recording(tmp_path, "paper-5", "excitation", 20.0, {}, seed)
+        robot, deployment, t, q, tau = read_recording(path, None)
+        assembly, settings, spec, library = deployment_inputs(deployment, None, None)
+        model = build_model(assembly)
+        ident = idn.identify(model, idn.filtered(t, q, tau, settings.rate_hz))
+        truth = ident.base.K @ idn.parameters(plant.true_model).nominal
+        covered += int(np.sum((ident.ci_lo <= truth) & (truth <= ident.ci_hi)))
+        total += truth.size
+        path.unlink()
+    assert covered / total >= 0.9, covered / total
+
+
+@pytest.mark.slow
+def test_truth_recovered_on_the_panda(tmp_path):
+    path, plant = _recording(tmp_path, "panda", "excitation-panda", 20.0, {})
+    robot, deployment, t, q, tau = read_recording(path, None)
+    assembly, settings, spec, library = deployment_inputs(deployment, None, None)
+    ident = idn.identify(build_model(assembly), idn.filtered(t, q, tau, settings.rate_hz))
+    truth = ident.base.K @ idn.parameters(plant.true_model).nominal
+    well = ident.well_excited
+    assert well.sum() >= 5
+    assert np.max(np.abs(ident.estimate[well] - truth[well]) / np.abs(truth[well])) < 0.02
+
+
+def test_a_live_window_is_checked_and_shown_on_the_live_view():
+    """mrrctl identify --live's per-window check, and its report on the live view's /identification."""
+    from services.cli.identify import live_window
+    from shared.live_view import IDENTIFICATION, LiveView
+    assembly = load_assembly("paper-5")
+    settings = ControlSettings()
+    spec = local_spec("paper-5/robust", assembly, settings)
+    pm = pinocchio_model(spec.model)
+    data = pm.createData()
+    window = []
+    qd = np.full(6, 0.3)  # rad/s: above the speed below which Coulomb friction is not judged
+    for k in range(int(3 * settings.rate_hz)):
+        q = qd * k / settings.rate_hz
+        extra = np.where(k > 700, 50.0, 0.0)  # a torque no box explains, after 1.4 s
+        window.append((JointState(k + 1, k / settings.rate_hz, q, qd, spec.id), TorqueCommand(
+            k + 1, inverse_dynamics(pm, data, spec.model, q, qd, np.zeros(6)) + extra, spec.id)))
+    assert live_window(spec, window[:int(1.5 * settings.rate_hz)]) is None  # too short to filter
+    report = live_window(spec, window)
+    assert report["outside"] and all(f > 0 for f in report["fraction_outside"])
+    report.update(windows=1, windows_outside=1, time=1.0)
+    (payload,) = LiveView().identification(json.dumps(report).encode(), 1.0)
+    assert payload.channel is IDENTIFICATION and json.loads(payload.data)["windows_outside"] == 1
+    with pytest.raises(InputError, match="fields"):
+        LiveView().identification(b'{"windows": 1}', 1.0)

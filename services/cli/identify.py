@@ -135,10 +135,11 @@ def analyse(assembly, settings: ControlSettings, spec: dict, library, t, q, tau,
     conf = idn.conformance(model, settings, signals)
     outside_base = idn.base_excluded(ident, ident.declared_lo, ident.declared_hi)
     fault = None
-    if conf.outside.any() or outside_base.any():
-        found = idn.faults(ident, idn.module_parameters(assembly, lib, model))
+    if conf.outside.any():
+        found = idn.faults(ident, idn.module_parameters(assembly, lib, model, directions=idn.directions_of(assembly,
+                                                                                                         library)))
         fault = asdict(found[0]) if found else None
-    proposal = idn.propose(assembly, library, spec, ident)
+    proposal = idn.propose(assembly, library, spec, ident, settings)
     std = ident.std
     rows = [{"module": ident.base.modules[i], "parameter": ident.base.names[i], "estimate": float(ident.estimate[i]),
              "ci": [float(ident.ci_lo[i]), float(ident.ci_hi[i])],
@@ -208,18 +209,28 @@ def proposal_file(report: dict) -> dict:
 
 
 def apply(api: str, library: str, spec: dict, assembly) -> dict:
-    """PUT the side file, then POST the assembly again and wait until it runs (the usual path's checks)."""
+    """PUT the side file, then POST the assembly again and wait until it runs (the usual path's checks);
+    if the deployment is refused, the side file before is put back (or the override dropped): InputError
+    or DeployFailed, nothing applied."""
     import httpx  # noqa: PLC0415
     from services.config_api.auth import auth_headers  # noqa: PLC0415
 
-    from .deploy import deploy_and_wait  # noqa: PLC0415
+    from .deploy import DeployFailed, deploy_and_wait  # noqa: PLC0415
     with httpx.Client(base_url=api, timeout=30.0, headers=auth_headers()) as client:
+        before = client.get(f"/libraries/{library}/uncertainty").raise_for_status().json()
         answer = client.put(f"/libraries/{library}/uncertainty", json=spec)
         if answer.status_code == 422:
             detail = answer.json()["detail"]
             raise InputError(f"proposed uncertainty: {detail['where']}", detail["reason"])
         answer.raise_for_status()
-    return deploy_and_wait(api, assembly.to_dict(), 120.0, "mrrctl identify --apply")
+        try:
+            return deploy_and_wait(api, assembly.to_dict(), 120.0, "mrrctl identify --apply")
+        except (InputError, DeployFailed):
+            if before["source"] == "shipped":
+                client.delete(f"/libraries/{library}/uncertainty").raise_for_status()
+            else:
+                client.put(f"/libraries/{library}/uncertainty", json=before["uncertainty"]).raise_for_status()
+            raise
 
 
 def run(args: argparse.Namespace) -> int:
@@ -236,7 +247,12 @@ def run(args: argparse.Namespace) -> int:
         args.out.write_text(json.dumps(body, indent=2) + "\n")
     applied = None
     if args.apply:
-        record = apply(args.api, assembly.library, body, assembly)
+        from .deploy import DeployFailed  # noqa: PLC0415
+        try:
+            record = apply(args.api, assembly.library, body, assembly)
+        except DeployFailed as e:
+            print(f"mrrctl identify: not applied (the side file before is back): {e}", file=sys.stderr)
+            return 1
         applied = {"deployment_id": record["id"], "status": record["status"]}
     report = {k: v for k, v in report.items() if k not in ("ident", "signals")}
     if args.json:
