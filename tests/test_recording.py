@@ -296,7 +296,8 @@ def test_mrrctl_record_follows_the_deployment_for_the_live_view_channels(tmp_pat
         _interrupt(proc)
     assert proc.returncode == 0, stderr
     records = _read(out)
-    assert _bus_counts(records) == {keys.state: 3}
+    assert _bus_counts(records) == {keys.state: 3, keys.deployment: 1}  # the deployment's inputs, for mrrctl identify
+    assert records[keys.deployment][0][3]["id"] == "dep-r"
     assert json.loads(stdout.strip().splitlines()[-1])["rejected"]["topology"] == 1
     (topology,) = [obj for *_, obj in records["/topology"]]  # the live view's channel
     assert (topology["seq"], topology["modules"], topology["source"]) == (4, reported.modules, "plant_sim")
