@@ -12,8 +12,8 @@ premise every guarantee rests on: the true robot lies in the interval box (pure 
   differences, weighted least squares on the base parameters (weights: the per-joint residual noise),
   the sigmoid friction by scipy.optimize.least_squares, the covariance by Newey-West (the filtered
   residuals are correlated in time), 95 % intervals from it.
-- ``conformance``: per sample, whether tau - tau_0(q, qd, qdd) lies in the enclosure [Phi_ID] of the
-  deployment's bound (eq. 12, y = qdd), and which module parameter best explains a departure.
+- ``conformance``: per sample, whether |tau - tau_0(q, qd, qdd)| stays within rho of the deployment's
+  bound (eqs. 11-13, y = qdd), and which module parameter best explains a departure.
 - ``proposal``: an uncertainty side file widened where the data lies outside, tightened where the
   intervals sit well inside.
 """
@@ -34,7 +34,7 @@ import scipy.special
 from .bounds import make_bound
 from .control import ControlSettings
 from .deployment import Recent
-from .dynamics import inverse_dynamics, pinocchio_model
+from .dynamics import pinocchio_model
 from .errors import InputError
 from .inertia import INERTIA_ORDER
 from .library import INERTIA_KEYS, GazSigmoid, ModuleLibrary, ViscousCoulomb, make_library, UncertaintySpec
@@ -408,7 +408,7 @@ def deployment_bound(model: RobotModel, settings: ControlSettings):
 
 @dataclass(frozen=True, eq=False)
 class Conformance:
-    """Per sample and joint, whether tau - tau_0(q, qd, qdd) left [Phi_ID] (eq. 12 at y = qdd)."""
+    """Per sample and joint, whether |tau - tau_0(q, qd, qdd)| exceeded rho (eqs. 11-13 at y = qdd)."""
 
     outside: np.ndarray  # (k, n) bool
     excess: np.ndarray  # (k, n) N m beyond the enclosure (0 inside)
@@ -423,20 +423,16 @@ def conformance(model: RobotModel, settings: ControlSettings, signals: Signals, 
     """The enclosure check at every sample of ``signals`` (a Coulomb joint's samples slower than
     COULOMB_MIN_SPEED are not judged: there the filtered torque smooths the friction's step)."""
     bound = deployment_bound(model, settings) if bound is None else bound
-    pm = pinocchio_model(model)
-    data = pm.createData()
     k, n = signals.q.shape
     excess, rho = np.zeros((k, n)), np.zeros(k)
     coulomb = parameters(model).viscous
     judged = np.ones((k, n), dtype=bool)  # the low-pass smooths Coulomb's step: not judged near a reversal
     judged[:, coulomb] = np.abs(signals.qd[:, coulomb]) >= COULOMB_MIN_SPEED
-    for s in range(k):
-        q, qd, qdd = signals.q[s], signals.qd[s], signals.qdd[s]
-        w = signals.tau[s] - inverse_dynamics(pm, data, model, q, qd, qdd)
-        lower, upper = bound.phi(q, qd, qdd)
-        excess[s] = np.maximum(lower - w, 0.0) + np.maximum(w - upper, 0.0)
-        rho[s] = math.hypot(*np.maximum(-lower, upper).tolist())
-    excess *= judged
+    for s in range(k):  # the controller's own call: tau_0 and rho of eq. 11 at the state, y = qdd
+        tau0, r = bound.nominal_and_rho(signals.q[s], signals.qd[s], signals.qdd[s])
+        excess[s] = np.abs(signals.tau[s] - tau0) - r
+        rho[s] = math.hypot(*r.tolist())
+    excess = np.maximum(excess, 0.0) * judged
     return Conformance(excess > 0, excess, rho)
 
 
