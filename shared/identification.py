@@ -377,17 +377,16 @@ def identify(model: RobotModel, signals: Signals, condition_limit: float = CONDI
         f0[:, sig] = _sigmoid_and_jacobian(phi, qd[:, sig])[0]
     b0 = np.linalg.lstsq(Wb[w > 0], (y - f0.reshape(-1))[w > 0], rcond=None)[0]
     theta = np.concatenate([b0, phi.reshape(-1)])
-    for _ in range(2):  # weights from the residuals, then the fit again with them
-        r = residual(theta)
-        noise = np.sqrt(np.sum((r.reshape(m, n) ** 2) * weight, axis=0) / np.maximum(weight.sum(axis=0), 1))
-        rw = np.repeat(1.0 / np.maximum(noise, 1e-12)[None, :], m, axis=0).reshape(-1) * w
-        if sig.size:
-            sol = scipy.optimize.least_squares(lambda th: residual(th) * rw, theta,
-                                               jac=lambda th: residual_and_jacobian(th)[1] * rw[:, None],
-                                               method="trf", x_scale="jac")
-            theta = sol.x
-        else:
-            theta = np.linalg.lstsq(Wb * rw[:, None], y * rw, rcond=None)[0]
+    # the weights: each joint's residual noise after that pass; then the fit with them
+    r = residual(theta)
+    noise = np.sqrt(np.sum((r.reshape(m, n) ** 2) * weight, axis=0) / np.maximum(weight.sum(axis=0), 1))
+    rw = np.repeat(1.0 / np.maximum(noise, 1e-12)[None, :], m, axis=0).reshape(-1) * w
+    if sig.size:
+        theta = scipy.optimize.least_squares(lambda th: residual(th) * rw, theta,
+                                             jac=lambda th: residual_and_jacobian(th)[1] * rw[:, None],
+                                             method="trf", x_scale="jac").x
+    else:
+        theta = np.linalg.lstsq(Wb * rw[:, None], y * rw, rcond=None)[0]
     r, J = residual_and_jacobian(theta)
     lags = max(1, int(round(NW_LAGS_S * signals.rate_hz / step)))
     cov = _newey_west(J * rw[:, None], r * rw, n, lags)
