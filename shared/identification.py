@@ -36,8 +36,7 @@ from .control import ControlSettings
 from .deployment import Recent
 from .dynamics import pinocchio_model
 from .errors import InputError
-from .inertia import INERTIA_ORDER
-from .library import INERTIA_KEYS, GazSigmoid, ModuleLibrary, ViscousCoulomb, make_library, UncertaintySpec
+from .library import INERTIA_KEYS, GazSigmoid, ModuleLibrary, ViscousCoulomb
 from .model import RobotModel, build_model
 from .trajectory import FourierSeries, fourier_within
 
@@ -433,15 +432,6 @@ def conformance(model: RobotModel, settings: ControlSettings, signals: Signals, 
         rho[s] = math.hypot(*r.tolist())
     excess = np.maximum(excess, 0.0) * judged
     return Conformance(excess > 0, excess, rho)
-
-
-def windows_outside(conf: Conformance, rate_hz: float, window_s: float) -> tuple[int, int]:
-    """(windows with any sample outside, windows) over consecutive windows of ``window_s``."""
-    size = max(1, int(round(window_s * rate_hz)))
-    count = conf.outside.shape[0] // size
-    if count == 0:
-        return 0, 0
-    return int(conf.outside[:count * size].reshape(count, size, -1).any(axis=(1, 2)).sum()), count
 
 
 # ---------------------------------------------------------------------------------------------
