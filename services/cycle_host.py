@@ -17,6 +17,7 @@ while no cycle runs, and at once when the watchdog fires. Every call into the cy
 from __future__ import annotations
 
 import collections
+import queue
 import sys
 import threading
 import time
@@ -34,6 +35,7 @@ from shared.messages import DeploymentMsg, JointState, ReferenceSetpoint, Torque
 from shared.motion import prepare_named, scenario_trajectories
 
 DIAGNOSTICS_HZ = 50.0
+MAX_PENDING_REQUESTS = 64  # motion requests waiting for the preparing thread; more are refused
 LIMITED_NOTES = frozenset({"deployment", "trajectory"})  # kinds of cycle notes that hostile input can repeat
 # wake: state put -> the cycle thread holds it; decode; step: reference and controller step; guard:
 # the final check; encode and put: the command's; cycle: states in hand -> command encoded (decode to
@@ -82,6 +84,7 @@ class CycleHost:
                                                       priority=zenoh.Priority.REAL_TIME)
         self._diagnostics_pub = session.declare_publisher(self.keys.diagnostics)
         self._deployments = bus.Mailbox()
+        self._requests: queue.Queue[TrajectoryRequest] = queue.Queue(MAX_PENDING_REQUESTS)
         self._subscribers = (session.declare_subscriber(self.keys.reference, self._on_reference),
                              session.declare_subscriber(self.keys.trajectory, self._on_trajectory),
                              *bus.follow_deployments(session, self.keys, self._deployments))
@@ -229,6 +232,7 @@ class CycleHost:
     def start(self) -> None:
         """The builder (off SCHED_FIFO), watchdog and diagnostics threads (they end when ``stop`` is set)."""
         self._threads.append(background_thread(self._build_loop, "deployment-builder"))
+        self._threads.append(background_thread(self._prepare_loop, "trajectory-prepare"))
         for target, name in ((self._watch_states, "state-watchdog"), (self._idle_diagnostics, "diagnostics")):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
@@ -248,15 +252,24 @@ class CycleHost:
             self._post(lambda: self.cycle.flag("trajectory_refused"))
             self._log_limited("trajectory", f"trajectory request refused: {e}")
             return
-        active = self.cycle.active
-        if request.kind != "named" or active is None:
-            self._post(lambda: self._trajectory(request))
-            return
+        try:
+            self._requests.put_nowait(request)  # in order, through the preparing thread
+        except queue.Full:
+            self._post(lambda: self.cycle.flag("trajectory_refused"))
+            self._log_limited("trajectory", f"trajectory request refused: more than {MAX_PENDING_REQUESTS} waiting")
 
-        def prepared() -> None:  # a named trajectory's costly part (the excitation's optimisation) off the loop
-            prepare_named(request.name, active.model, self.cycle.named)
+    def _prepare_loop(self) -> None:
+        """Each motion request in turn to the cycle, a named trajectory's costly part (the excitation's
+        optimisation, cached per model) made first, off the loop."""
+        while not self.stop.is_set():
+            try:
+                request = self._requests.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            active = self.cycle.active
+            if request.kind == "named" and active is not None:
+                prepare_named(request.name, active.model, self.cycle.named)
             self._post(lambda: self._trajectory(request))
-        background_thread(prepared, "trajectory-prepare")
 
     def _trajectory(self, request: TrajectoryRequest) -> None:
         """(caller holds the lock)"""

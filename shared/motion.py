@@ -14,8 +14,10 @@ from .model import Limits, RobotModel
 from .trajectory import PointToPoint, rest_configuration, trajectory_from_dict
 
 SCENARIOS_ROOT = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
-# "paper" names the trajectory of the first shipped scenario that runs the active assembly, else this one
+# "paper" names the trajectory of the first shipped scenario that runs the active assembly with one of the
+# paper's motions (not an identification's excitation), else this one
 PAPER_DEFAULT_SCENARIO = "paper-assemblies"
+NOT_PAPER_KINDS = frozenset({"excitation"})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -51,7 +53,8 @@ def scenario_trajectories() -> dict[str, tuple[list, dict]]:
 def named_trajectory(name: str, model: RobotModel, q0: np.ndarray, named: dict):
     """The trajectory of scenario ``name`` started at ``q0`` (eq. 32's q(t0)), within the limits."""
     if name == "paper":
-        name = next((n for n, (assemblies, _) in named.items() if model.name in assemblies), PAPER_DEFAULT_SCENARIO)
+        name = next((n for n, (assemblies, spec) in named.items()
+                     if model.name in assemblies and spec.get("kind") not in NOT_PAPER_KINDS), PAPER_DEFAULT_SCENARIO)
     if name not in named:
         raise InputError("trajectory.name", f"unknown trajectory {name!r}; known: {['paper', *named]}")
     spec = dict(named[name][1])

@@ -72,9 +72,10 @@ _KEY_OF = {JointState: "state", TorqueCommand: "command", Diagnostics: "diagnost
 # a recording can be identified against the model it ran (mrrctl identify)
 DEPLOYMENT_FIELDS = ("id", "assembly", "settings", "plant", "uncertainty")
 DEPLOYMENT_SCHEMA = _schema("mrrctl.Deployment", "the deployment's inputs: assembly, settings, plant spec and "
-                            "uncertainty override (null: the library's own)", {
+                            "uncertainty override (left out: the library's own)", {
                                 "id": _STRING, "assembly": {"type": "object"}, "settings": {"type": "object"},
-                                "plant": {"type": "object"}, "uncertainty": {"type": ["object", "null"]}})
+                                "plant": {"type": "object"}, "uncertainty": {"type": "object"}},
+                            optional=("uncertainty",))
 
 
 def message_json(msg) -> bytes:
@@ -157,7 +158,7 @@ class Recorder:
                                                   json.dumps(DEPLOYMENT_SCHEMA).encode())
             self._channels[(robot, DeploymentSpec)] = (self._writer.register_channel(topic, "json", schema), topic)
         channel, topic = self._channels[(robot, DeploymentSpec)]
-        data = json.dumps({f: getattr(spec.msg, f) for f in DEPLOYMENT_FIELDS}, allow_nan=False).encode()
+        data = compact_json({f: getattr(spec.msg, f) for f in DEPLOYMENT_FIELDS}, "recording deployment")
         count = self.counts.get(topic, 0)
         ns = _ns(t, f"recording {topic}")
         self._writer.add_message(channel, log_time=ns, data=data, publish_time=ns, sequence=count & 0xFFFFFFFF)

@@ -385,7 +385,8 @@ def test_up_view_service_starts_and_reports_ready(tmp_path):
 
 def test_every_schema_is_one_the_apps_parse(tmp_path):
     advertised = {c.topic: json.loads(c.schema) for c in CHANNELS if c.schema_encoding == "jsonschema"}
-    assert len(advertised) == 5
+    assert set(advertised) == {"/diagnostics", "/identification", "/joint_commands", "/joint_states",
+                               "/robot_description", "/topology"}
     recorded = tmp_path / "run.mcap"
     with Recorder(recorded, robot="arm") as rec:
         rec.deployment(deployment_spec(scenario_deployment("d1", "paper-5")), 1.0)
@@ -396,7 +397,7 @@ def test_every_schema_is_one_the_apps_parse(tmp_path):
     with open(recorded, "rb") as f:
         summary = make_reader(f).get_summary()
     written = {f"mcap {s.name}": json.loads(s.data) for s in summary.schemas.values() if s.encoding == "jsonschema"}
-    assert len(written) == 8  # the view's five and the bus keys' three
+    assert len(written) == 9  # the view's five (no /identification in a recording), the bus keys' three, the deployment
     for name, schema in {**advertised, **written}.items():
         assert app_schema_problems(schema) == [], name
     # what the apps refuse, each named
