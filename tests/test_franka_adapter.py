@@ -20,7 +20,7 @@ from services.bus import Mailbox, fetch_into
 from shared.messages import Diagnostics, DeploymentMsg, JointState, ResumeRequest, Topology, TorqueCommand, decode, \
     encode
 from shared.model import build_model
-from stacks import PrivateBus
+from stacks import PANDA_BAND, PrivateBus
 from waiting import Recorder, wait_for
 
 PANDA_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])  # N m, the Panda's datasheet
@@ -264,7 +264,7 @@ def test_co_located_controller_answers_each_state_within_its_period():
     try:
         wait_for(lambda: deployment.matching_status.matching)
         deployment.put(encode(DeploymentMsg("panda-c", load_assembly("panda").to_dict(),
-                                            {"rate_hz": 1000.0, "watchdog_periods": 250})))
+                                            {"rate_hz": 1000.0, "watchdog_periods": 250, **PANDA_BAND})))
 
         def written():
             adapter.cycle()
