@@ -142,30 +142,35 @@ SERVICE_RT_PRIORITY = {f"services.{'plant_sim' if spec.name == 'plant' else spec
 
 
 class ServiceProcesses:
-    """Service processes of one test, each under the scheduling the compose file gives it (as ``mrrctl
-    up`` runs it: a CPU-bound neighbour does not preempt a control loop); all of them are stopped
-    (terminate, then kill) at teardown."""
+    """Service processes of one test, those on the wall clock under the scheduling the compose file
+    gives them (as ``mrrctl up`` runs them: a CPU-bound neighbour does not preempt a control loop); all
+    of them are stopped (terminate, then kill) at teardown."""
 
     def __init__(self, port: int, logs: Path):
         self.port, self.logs, self.procs, self.killed = port, logs, {}, set()
         self.env = dict(os.environ, MRRCTL_ZENOH_PORT=str(port), PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1", PYTHONFAULTHANDLER="1")
         self.env.pop("MRRCTL_ZENOH_CONFIG", None)
 
-    def start(self, name: str, module: str, *args: str) -> subprocess.Popen:
+    def start(self, name: str, module: str, *args: str, realtime: bool = False) -> subprocess.Popen:
+        """``python -m module args``; ``realtime`` (a wall-clock service): under the compose file's
+        scheduling for it (a lockstep one keeps the normal scheduler: it depends on no clock, and
+        flat out under SCHED_FIFO it would starve the test's own subscribers)."""
         log = open(self.logs / f"{name}.log", "a")
         proc = subprocess.Popen([sys.executable, "-m", module, *args], cwd=ROOT, env=self.env,
                                 stdout=log, stderr=subprocess.STDOUT)
         log.close()
-        if SERVICE_RT_PRIORITY.get(module):  # still one thread: those it starts inherit the policy
+        if realtime and SERVICE_RT_PRIORITY.get(module):  # still one thread: those it starts inherit the policy
             set_realtime(proc.pid, SERVICE_RT_PRIORITY[module])
         self.procs.setdefault(name, []).append(proc)
         return proc
 
     def plant(self, robot: str, clock: str = "lockstep", *extra: str, name: str | None = None):
-        return self.start(name or f"plant-{robot}", "services.plant_sim", "--robot", robot, "--clock", clock, *extra)
+        return self.start(name or f"plant-{robot}", "services.plant_sim", "--robot", robot, "--clock", clock, *extra,
+                          realtime=clock == "realtime")
 
     def controller(self, robot: str, clock: str = "lockstep", name: str | None = None):
-        return self.start(name or f"controller-{robot}", "services.controller", "--robot", robot, "--clock", clock)
+        return self.start(name or f"controller-{robot}", "services.controller", "--robot", robot, "--clock", clock,
+                          realtime=clock == "realtime")
 
     def kill(self, proc: subprocess.Popen) -> None:
         """SIGKILL, as a crash: no clean shutdown."""

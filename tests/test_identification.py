@@ -138,7 +138,7 @@ def test_a_recording_names_its_robot_and_deployment(tmp_path):
     assert q.shape == tau.shape == (500, 6)
     with pytest.raises(InputError, match="no states"):
         read_recording(path, "other")
-    assert json.loads(json.dumps(deployment))["uncertainty"] is None
+    assert "uncertainty" not in deployment  # left out: the library's own
 
 
 # ---------------------------------------------------------------------------------------------
