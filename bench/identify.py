@@ -13,6 +13,7 @@ import numpy as np
 import pinocchio as pin
 
 from shared import identification as idn
+from shared.excitation import excitation, excitation_shape
 from shared.assembly import load_assembly
 from shared.control import ControlSettings
 from shared.dynamics import pinocchio_model
@@ -36,7 +37,7 @@ def synthetic(model, seconds: float, rate: float, seed: int, true: np.ndarray | 
     params = idn.parameters(model)
     if true is None:
         true = params.lo + rng.uniform(0, 1, params.nominal.size) * (params.hi - params.lo)
-    r = idn.excitation(model, rest_configuration(model.limits)).sample_many(np.arange(int(seconds * rate)) / rate)
+    r = excitation(model, rest_configuration(model.limits)).sample_many(np.arange(int(seconds * rate)) / rate)
     pm = pinocchio_model(model)
     data = pm.createData()
     tau = np.concatenate([idn.regressor(pm, data, params, r.q[k:k + 4096], r.qd[k:k + 4096], r.qdd[k:k + 4096])
@@ -50,7 +51,7 @@ def synthetic(model, seconds: float, rate: float, seed: int, true: np.ndarray | 
 def run(args) -> dict:
     warnings.filterwarnings("ignore", message=".*triangle inequality.*")
     model = build_model(load_assembly(args.assembly))
-    idn.excitation_shape(model, 5, 10.0, 0.8, 0)  # the trajectory's optimisation: not what is timed
+    excitation_shape(model, 5, 10.0, 0.8, 0)  # the trajectory's optimisation: not what is timed
     t, q, tau = synthetic(model, args.seconds, args.rate, args.seed)
     start = time.perf_counter()
     signals = idn.filtered(t, q, tau, args.rate)

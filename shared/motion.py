@@ -11,7 +11,8 @@ import numpy as np
 
 from .errors import InputError
 from .model import Limits, RobotModel
-from .trajectory import PointToPoint, rest_configuration, trajectory_from_dict
+from .excitation import trajectory_of
+from .trajectory import PointToPoint, rest_configuration
 
 SCENARIOS_ROOT = Path(__file__).resolve().parents[1] / "deploy" / "scenarios"
 # "paper" names the trajectory of the first shipped scenario that runs the active assembly with one of the
@@ -59,7 +60,7 @@ def named_trajectory(name: str, model: RobotModel, q0: np.ndarray, named: dict):
         raise InputError("trajectory.name", f"unknown trajectory {name!r}; known: {['paper', *named]}")
     spec = dict(named[name][1])
     spec[{"point_to_point": "q_start", "hold": "q"}.get(spec.get("kind"), "q0")] = [float(x) for x in q0]
-    return trajectory_from_dict(spec, model, f"trajectory {name!r}")
+    return trajectory_of(spec, model, f"trajectory {name!r}")
 
 
 def prepare_named(name: str, model: RobotModel, named: dict) -> None:

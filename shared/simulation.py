@@ -28,7 +28,8 @@ from .motion import list_scenarios, resolve_scenario
 from .plant import Plant
 from .plant_spec import PlantSpec
 from .safety import CommandGate, plant_deployment
-from .trajectory import Trajectory, trajectory_from_dict
+from .excitation import trajectory_of
+from .trajectory import Trajectory
 from .tuner import psd_noise_level
 from .validation import check_keys, number
 
@@ -329,11 +330,11 @@ class Scenario:
     duration_s: float
     plant: PlantSpec
     control: ControlSettings
-    trajectory: dict  # trajectory_from_dict spec, instantiated per assembly
+    trajectory: dict  # trajectory_of spec, instantiated per assembly
     figures: tuple[str, ...]  # figure kinds for services.cli.figures
 
     def trajectory_for(self, assembly: Assembly, library: ModuleLibrary | None = None) -> Trajectory:
-        return trajectory_from_dict(self.trajectory, build_model(assembly, library), "scenario.trajectory")
+        return trajectory_of(self.trajectory, build_model(assembly, library), "scenario.trajectory")
 
 
 def scenario_from_dict(data: dict) -> Scenario:

@@ -306,15 +306,15 @@ def check_within_limits(trajectory: Trajectory, model: RobotModel, where: str = 
 _KINDS = {"sin_squared": {"kind", "C", "omega", "q0"},
           "sin_squared_within": {"kind", "omega", "scale", "q0"},
           "point_to_point": {"kind", "q_start", "q_goal", "fraction"},
-          "hold": {"kind", "q"},
-          "excitation": {"kind", "q0", "harmonics", "period_s", "scale", "seed"}}
+          "hold": {"kind", "q"}}
 
 
 def trajectory_from_dict(d: dict, model: RobotModel, where: str = "trajectory") -> Trajectory:
     """A trajectory from JSON (``kind`` one of sin_squared, sin_squared_within, point_to_point,
-    hold, excitation), checked against the model's limits; a missing ``q0``/``q`` is the rest configuration."""
+    hold; excitation: shared/excitation.py), checked against the model's limits; a missing ``q0``/``q``
+    is the rest configuration."""
     if not isinstance(d, dict) or d.get("kind") not in _KINDS:
-        raise InputError(f"{where}.kind", f"must be one of {sorted(_KINDS)}")
+        raise InputError(f"{where}.kind", f"must be one of {sorted([*_KINDS, 'excitation'])}")
     check_keys(d, _KINDS[d["kind"]], where)
     rest = rest_configuration(model.limits)
     try:
@@ -322,10 +322,6 @@ def trajectory_from_dict(d: dict, model: RobotModel, where: str = "trajectory") 
             traj = SinSquared(d.get("C"), d.get("omega"), d.get("q0", rest))
         elif d["kind"] == "sin_squared_within":
             traj = sin_squared_within(model, d.get("omega"), d.get("scale", 0.3), d.get("q0"))
-        elif d["kind"] == "excitation":
-            from .identification import excitation  # noqa: PLC0415 (identification imports this module)
-            traj = excitation(model, d.get("q0", rest), d.get("harmonics", 5), d.get("period_s", 10.0),
-                              d.get("scale", 0.8), d.get("seed", 0))
         elif d["kind"] == "point_to_point":
             traj = PointToPoint(d.get("q_start", rest), d.get("q_goal"), model.limits, d.get("fraction", 0.5))
         else:

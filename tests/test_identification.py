@@ -12,6 +12,8 @@ import pytest
 from services.cli.identify import analyse, deployment_inputs, read_recording
 from services.cli.main import main
 from shared import identification as idn
+import shared.excitation as excitation_module
+from shared.excitation import excitation_shape
 from shared.assembly import load_assembly
 from shared.control import ControlSettings
 from shared.deployment import local_spec
@@ -23,7 +25,7 @@ from shared.motion import named_trajectory, scenario_trajectories
 from shared.plant import Plant
 from shared.recording import Recorder, record_run
 from shared.simulation import load_scenario, run
-from shared.trajectory import check_within_limits, rest_configuration
+from shared.trajectory import check_within_limits, fourier_within, rest_configuration
 
 warnings.filterwarnings("ignore", message=".*triangle inequality.*")
 
@@ -47,12 +49,12 @@ def test_excitation_is_a_named_trajectory_within_the_limits_that_starts_at_rest(
     assert np.all(np.abs(r.qd) <= lim.velocity) and np.all(np.abs(r.qdd) <= lim.acceleration)
     np.testing.assert_allclose(traj.sample(10.0).q, q0, atol=1e-9)  # each period ends where it began
     # the optimisation's condition number is reported, and a random series of the same limits is worse
-    _, _, condition = idn.excitation_shape(paper5, 5, 10.0, 0.8, 0)
+    _, _, condition = excitation_shape(paper5, 5, 10.0, 0.8, 0)
     assert condition < idn.CONDITION_LIMIT
     pm = pinocchio_model(paper5)
     base, params = idn.base_of(paper5), idn.parameters(paper5)
-    a, b = idn._shape(np.random.default_rng(7).standard_normal(2 * 6 * 4), 6, 5)
-    random = idn.fourier_within(paper5, a, b, 10.0, 0.5 * (lim.position_lower + lim.position_upper), 0.8)
+    a, b = excitation_module._shape(np.random.default_rng(7).standard_normal(2 * 6 * 4), 6, 5)
+    random = fourier_within(paper5, a, b, 10.0, 0.5 * (lim.position_lower + lim.position_upper), 0.8)
     s = random.sample_many(np.arange(48) * 10.0 / 48)
     assert idn.condition_number(idn.regressor(pm, pm.createData(), params, s.q, s.qd, s.qdd)[:, base.independent]) \
         > condition
