@@ -339,10 +339,9 @@ def test_a_non_finite_torque_is_never_returned(paper5, named):
 
 
 def test_paper_names_the_papers_motion_of_the_assembly_not_an_excitation(paper5, panda, named):
-    for active, scenario in ((paper5, "paper-assemblies"), (panda, "panda")):
+    for active, scenario, excitation in ((paper5, "paper-assemblies", "excitation"), (panda, "panda", "excitation-panda")):
+        assert active.model.name in named[excitation][0]  # an identification scenario runs this robot too, listed first
+        assert list(named).index(excitation) < list(named).index(scenario)
         q0 = rest_configuration(active.model.limits)
         paper, own = (named_trajectory(name, active.model, q0, named) for name in ("paper", scenario))
         np.testing.assert_array_equal(paper.sample(1.3).q, own.sample(1.3).q)
-        assert "excitation" in named and not np.allclose(  # an identification scenario runs these robots too
-            named_trajectory("excitation" if scenario != "panda" else "excitation-panda", active.model, q0,
-                             named).sample(1.3).q, paper.sample(1.3).q)
