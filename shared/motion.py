@@ -51,11 +51,16 @@ def scenario_trajectories() -> dict[str, tuple[list, dict]]:
     return named
 
 
+def paper_scenario(assembly: str, named: dict) -> str | None:
+    """The first shipped scenario that runs ``assembly`` with one of the paper's motions, or None."""
+    return next((n for n, (assemblies, spec) in named.items()
+                 if assembly in assemblies and spec.get("kind") not in NOT_PAPER_KINDS), None)
+
+
 def named_trajectory(name: str, model: RobotModel, q0: np.ndarray, named: dict):
     """The trajectory of scenario ``name`` started at ``q0`` (eq. 32's q(t0)), within the limits."""
     if name == "paper":
-        name = next((n for n, (assemblies, spec) in named.items()
-                     if model.name in assemblies and spec.get("kind") not in NOT_PAPER_KINDS), PAPER_DEFAULT_SCENARIO)
+        name = paper_scenario(model.name, named) or PAPER_DEFAULT_SCENARIO
     if name not in named:
         raise InputError("trajectory.name", f"unknown trajectory {name!r}; known: {['paper', *named]}")
     spec = dict(named[name][1])

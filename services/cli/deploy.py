@@ -19,7 +19,7 @@ from services.config_api.auth import auth_headers
 from services.config_api.schemas import MOTION_WAIT_S
 from shared.assembly import resolve_assembly
 from shared.errors import InputError
-from shared.motion import list_scenarios, resolve_scenario
+from shared.motion import paper_scenario, resolve_scenario, scenario_trajectories
 
 DEFAULT_API = "http://127.0.0.1:8000"
 FINAL = ("active", "failed", "superseded")
@@ -43,15 +43,14 @@ def read_json(path: Path, flag: str) -> dict:
 
 
 def scenario_band(body: dict) -> dict:
-    """The torque-noise band (sigma_u_min, sigma_u_max) of the first shipped scenario that runs the assembly
-    named in ``body``, {} if none does: the Panda's is not the defaults' IMPROV band, at which its design is
+    """The torque-noise band (sigma_u_min, sigma_u_max) of the scenario ``paper`` names for the assembly
+    named in ``body`` (shared.motion.paper_scenario), {} if none runs it: the Panda's is not the defaults' IMPROV band, at which its design is
     refused (docs/guarantee.md)."""
-    for name in list_scenarios():
-        data = json.loads(resolve_scenario(name).read_text())
-        if body.get("name") in data.get("assemblies", []):
-            control = data.get("control", {})
-            return {k: control[k] for k in ("sigma_u_min", "sigma_u_max") if k in control}
-    return {}
+    name = paper_scenario(body.get("name"), scenario_trajectories())
+    if name is None:
+        return {}
+    control = json.loads(resolve_scenario(name).read_text()).get("control", {})
+    return {k: control[k] for k in ("sigma_u_min", "sigma_u_max") if k in control}
 
 
 def deploy_and_wait(api: str, body: dict, timeout_s: float, requested_by: str,
