@@ -13,6 +13,7 @@ import numpy as np
 import pinocchio as pin
 
 from shared import identification as idn
+from shared import linear_parameters as lp
 from shared.excitation import excitation, excitation_shape
 from shared.assembly import load_assembly
 from shared.control import ControlSettings
@@ -34,13 +35,13 @@ def synthetic(model, seconds: float, rate: float, seed: int, true: np.ndarray | 
     regressor) for the linear parameters ``true`` (default: a uniform draw from the box), plus the
     nominal sigmoid friction; q with ``sigma_q`` noise."""
     rng = np.random.default_rng(seed)
-    params = idn.parameters(model)
+    params = lp.parameters(model)
     if true is None:
         true = params.lo + rng.uniform(0, 1, params.nominal.size) * (params.hi - params.lo)
     r = excitation(model, rest_configuration(model.limits)).sample_many(np.arange(int(seconds * rate)) / rate)
     pm = pinocchio_model(model)
     data = pm.createData()
-    tau = np.concatenate([idn.regressor(pm, data, params, r.q[k:k + 4096], r.qd[k:k + 4096], r.qdd[k:k + 4096])
+    tau = np.concatenate([lp.regressor(pm, data, params, r.q[k:k + 4096], r.qd[k:k + 4096], r.qdd[k:k + 4096])
                           .reshape(-1, model.dof, true.size) @ true for k in range(0, r.q.shape[0], 4096)])
     for g in model.friction:
         if g.kind == "sigmoid":

@@ -12,7 +12,7 @@ import scipy.optimize
 
 from .dynamics import pinocchio_model
 from .errors import InputError
-from .identification import base_of, condition_number, parameters, regressor
+from .linear_parameters import base_of, condition_number, parameters, regressor
 from .model import RobotModel
 from .trajectory import FourierSeries, Trajectory, check_within_limits, fourier_within, rest_configuration, \
     trajectory_from_dict

@@ -86,6 +86,33 @@ def rig(request):
         r.close()
 
 
+def answered_unless_stalled(rig) -> str | None:
+    """One state answered: the cycle's mode then, or None if this test (the plant) stalled past the
+    watchdog (the trip is then right: checked)."""
+    rig.answered()
+    mode = rig.service.cycle.mode
+    if mode == "fault":
+        assert time.perf_counter() - rig.put_at >= TIMEOUT_S, "a watchdog trip without a stall of its plant"
+        return None
+    return mode
+
+
+def recovered_and_resumed(rig, dep_id: str) -> bool:
+    """A restarted plant: held for SETTLE_S of plant time, then the trajectory again; False if a stall of
+    this test tripped the watchdog on the way."""
+    rig.restart_plant(dep_id)
+    while rig.t < SETTLE_S:
+        mode = answered_unless_stalled(rig)
+        if mode is None:
+            return False
+        assert mode == "hold"
+    while (mode := answered_unless_stalled(rig)) != "trajectory":
+        if mode is None:
+            return False
+        assert mode == "hold" and rig.t < SETTLE_S + 1.0, (mode, rig.t)
+    return True
+
+
 def test_after_the_watchdog_recovers_the_named_trajectory_runs_again(rig):
     rig.deploy("dep-w")
     rig.answered()
@@ -95,12 +122,9 @@ def test_after_the_watchdog_recovers_the_named_trajectory_runs_again(rig):
     at, fault = rig.fault(silent)
     assert fault.flag_counts["state_timeout"] == 1 and fault.deployment_id == "dep-w"
     assert at - silent >= TIMEOUT_S
-    rig.restart_plant("dep-w")  # a restarted plant: seq and time from the start again
-    assert rig.answered().seq == 1 and rig.service.cycle.mode == "hold"
-    while rig.t < SETTLE_S:  # it holds for SETTLE_S of plant time, then resumes what ran
-        rig.answered()
-        assert rig.service.cycle.mode == "hold"
-    wait_for(lambda: rig.answered() and rig.service.cycle.mode == "trajectory", "the trajectory resumed")
+    # a restarted plant: seq and time from the start again; it holds for SETTLE_S of plant time, then
+    # resumes what ran (again from a restart if this test, the plant, stalled past the watchdog meanwhile)
+    assert any(recovered_and_resumed(rig, "dep-w") for _ in range(3)), "three stalls in a row tripped the watchdog"
     assert rig.service.cycle.request == TrajectoryRequest("named", "paper")
     wait_for(lambda: rig.diagnostics.last(lambda d: flags_raised(fault, d).get("state_recovered")), "the recovery flag")
 

@@ -12,6 +12,7 @@ import pytest
 from services.cli.identify import analyse, deployment_inputs, read_recording
 from services.cli.main import main
 from shared import identification as idn
+from shared import linear_parameters as lp
 import shared.excitation as excitation_module
 from shared.excitation import excitation_shape
 from shared.assembly import load_assembly
@@ -52,19 +53,19 @@ def test_excitation_is_a_named_trajectory_within_the_limits_that_starts_at_rest(
     _, _, condition = excitation_shape(paper5, 5, 10.0, 0.8, 0)
     assert condition < idn.CONDITION_LIMIT
     pm = pinocchio_model(paper5)
-    base, params = idn.base_of(paper5), idn.parameters(paper5)
+    base, params = lp.base_of(paper5), lp.parameters(paper5)
     a, b = excitation_module._shape(np.random.default_rng(7).standard_normal(2 * 6 * 4), 6, 5)
     random = fourier_within(paper5, a, b, 10.0, 0.5 * (lim.position_lower + lim.position_upper), 0.8)
     s = random.sample_many(np.arange(48) * 10.0 / 48)
-    assert idn.condition_number(idn.regressor(pm, pm.createData(), params, s.q, s.qd, s.qdd)[:, base.independent]) \
+    assert lp.condition_number(lp.regressor(pm, pm.createData(), params, s.q, s.qd, s.qdd)[:, base.independent]) \
         > condition
 
 
 def test_base_parameters_reproduce_the_torque(paper5):
     """W p = W_base (K p) for every state: the base parameters lose nothing of the torque."""
     pm = pinocchio_model(paper5)
-    params, base = idn.parameters(paper5), idn.base_of(paper5)
-    W = idn.regressor(pm, pm.createData(), params, *idn.random_states(paper5, 20, 3))
+    params, base = lp.parameters(paper5), lp.base_of(paper5)
+    W = lp.regressor(pm, pm.createData(), params, *lp.random_states(paper5, 20, 3))
     p = params.nominal * np.random.default_rng(1).uniform(0.5, 1.5, params.nominal.size)
     np.testing.assert_allclose(W[:, base.independent] @ (base.K @ p), W @ p, rtol=1e-9, atol=1e-9)
     assert np.linalg.matrix_rank(W[:, base.independent]) == base.K.shape[0]
@@ -88,7 +89,7 @@ def test_truth_recovered_from_a_simulated_recording_of_paper_5(tmp_path):
     assembly, settings, spec, library = deployment_inputs(deployment, None, None)
     report = analyse(assembly, settings, spec, library, t, q, tau, settings.rate_hz)
     ident = report["ident"]
-    truth = ident.base.K @ idn.parameters(plant.true_model).nominal
+    truth = ident.base.K @ lp.parameters(plant.true_model).nominal
     well = ident.well_excited
     assert well.sum() >= 5, "too few well-excited base parameters"
     rel = np.abs(ident.estimate[well] - truth[well]) / np.abs(truth[well])
@@ -155,7 +156,7 @@ def _true_plant_violations(model, settings, signals, params, true, stride: int =
     count = 0
     for k in range(0, signals.q.shape[0], stride):
         q, qd, qdd = signals.q[k], signals.qd[k], signals.qdd[k]
-        w = idn.regressor(pm, data, params, q, qd, qdd) @ (true - params.nominal)
+        w = lp.regressor(pm, data, params, q, qd, qdd) @ (true - params.nominal)
         lower, upper = bound.phi(q, qd, qdd)
         count += bool(np.any((w < lower) | (w > upper)))
     return count
@@ -188,7 +189,7 @@ def _check_payload(assembly, settings, spec, library, t, q, tau, true_of) -> dic
     assert changes and all(c["reason"] for c in changes)
     assert any(c["parameter"].endswith(".mass") and c["to"][1] > c["from"][1] + 1.0 for c in changes), changes
     widened = build_model(assembly, with_uncertainty(library, report["proposal"]["uncertainty"], "proposed"))
-    params = idn.parameters(model)
+    params = lp.parameters(model)
     true = true_of(model, params)
     assert _true_plant_violations(model, settings, report["signals"], params, true) > 0
     assert _true_plant_violations(widened, settings, report["signals"], params, true) == 0
@@ -202,7 +203,7 @@ def test_an_undeclared_payload_is_caught_and_the_widened_box_encloses_it_light()
     _, settings, spec, library = deployment_inputs({"id": "x", "assembly": assembly.to_dict(), "settings": {},
                                                     "plant": {}, "uncertainty": None}, None, None)
     model = build_model(assembly)
-    true = _with_payload(model, idn.parameters(model), 2.0)
+    true = _with_payload(model, lp.parameters(model), 2.0)
     t, q, tau = synthetic(model, 16.0, settings.rate_hz, 0, true)
     _check_payload(assembly, settings, spec, library, t, q, tau, lambda m, p: true)
 
@@ -220,7 +221,7 @@ def _check_tightened(assembly, settings, spec, library, t, q, tau, true, inertia
     before, after = report["proposal"]["rho_norm_mean"]
     assert after < 0.8 * before, (before, after)
     tight = build_model(assembly, with_uncertainty(library, report["proposal"]["uncertainty"], "proposed"))
-    params = idn.parameters(tight)
+    params = lp.parameters(tight)
     assert _true_plant_violations(tight, settings, report["signals"], params, true) == 0
     return report
 
@@ -233,7 +234,7 @@ def test_a_tighter_box_pays_light():
     _, settings, spec, library = deployment_inputs({"id": "x", "assembly": assembly.to_dict(), "settings": {},
                                                     "plant": {}, "uncertainty": None}, None, None)
     model = build_model(assembly)
-    params = idn.parameters(model)
+    params = lp.parameters(model)
     rng = np.random.default_rng(5)
     true = params.nominal + 0.2 * rng.uniform(-1, 1, params.nominal.size) * 0.5 * (params.hi - params.lo)
     t, q, tau = synthetic(model, 16.0, settings.rate_hz, 1, true)
@@ -250,7 +251,7 @@ def test_an_undeclared_payload_is_caught_on_the_mujoco_plant(tmp_path):
     assembly, settings, spec, library = deployment_inputs(deployment, None, None)
     # the plant's true parameters with its payload at the tool
     _check_payload(assembly, settings, spec, library, t, q, tau,
-                   lambda model, params: _with_payload(model, idn.parameters(plant.true_model), 2.0))
+                   lambda model, params: _with_payload(model, lp.parameters(plant.true_model), 2.0))
 
 
 @pytest.mark.slow
@@ -263,7 +264,7 @@ def test_a_tighter_box_pays_on_the_mujoco_plant(tmp_path):
     robot, deployment, t, q, tau = read_recording(path, None)
     assembly, settings, spec, library = deployment_inputs(deployment, None, None)
     report = _check_tightened(assembly, settings, spec, library, t, q, tau,
-                              idn.parameters(plant.true_model).nominal, inertial=False)
+                              lp.parameters(plant.true_model).nominal, inertial=False)
     (tmp_path / "tightened.json").write_text(json.dumps(report["proposal"]["uncertainty"]))
 
 
@@ -300,7 +301,7 @@ def test_confidence_intervals_cover_the_truth_over_seeds(tmp_path):
         assembly, settings, spec, library = deployment_inputs(deployment, None, None)
         model = build_model(assembly)
         ident = idn.identify(model, idn.filtered(t, q, tau, settings.rate_hz))
-        truth = ident.base.K @ idn.parameters(plant.true_model).nominal
+        truth = ident.base.K @ lp.parameters(plant.true_model).nominal
         covered += int(np.sum((ident.ci_lo <= truth) & (truth <= ident.ci_hi)))
         total += truth.size
         path.unlink()
@@ -313,7 +314,7 @@ def test_truth_recovered_on_the_panda(tmp_path):
     robot, deployment, t, q, tau = read_recording(path, None)
     assembly, settings, spec, library = deployment_inputs(deployment, None, None)
     ident = idn.identify(build_model(assembly), idn.filtered(t, q, tau, settings.rate_hz))
-    truth = ident.base.K @ idn.parameters(plant.true_model).nominal
+    truth = ident.base.K @ lp.parameters(plant.true_model).nominal
     well = ident.well_excited
     assert well.sum() >= 5
     assert np.max(np.abs(ident.estimate[well] - truth[well]) / np.abs(truth[well])) < 0.02

@@ -41,12 +41,14 @@ DONE_KEY = {"controller": "command", "plant": "state", "config_api": "deployment
 
 def _child_probe(config_path: str) -> None:
     """Try to open a session; print one JSON line saying whether it connected."""
+    start = time.monotonic()
     try:
         session = zenoh.open(zenoh.Config.from_json5(Path(config_path).read_text()))
     except zenoh.ZError as e:
         print(json.dumps({"connected": False, "error": str(e)}), flush=True)
         return
-    print(json.dumps({"connected": True, "peers": len(list(session.info.peers_zid()))}), flush=True)
+    print(json.dumps({"connected": True, "peers": len(list(session.info.peers_zid())),
+                      "open_s": time.monotonic() - start}), flush=True)
     session.close()
 
 
@@ -97,7 +99,9 @@ from shared.keys import robot_keys  # noqa: E402
 # a Zenoh call blocked in native code never returns to Python for a signal: end the run from a thread,
 # far above the tests' own waits (it ends the whole run)
 pytestmark = pytest.mark.timeout(300, method="thread")
-PROBE_TIMEOUT_MS = 1500  # a TLS handshake on loopback takes milliseconds; a refused one never succeeds
+CONNECT_TIMEOUT_MS = 20_000  # a peer that should connect: as long as a busy machine needs (it returns at once)
+REFUSED_MARGIN = 5  # a refused peer tries this many times as long as the rightful ones took here...
+REFUSED_MIN_MS = 1500  # ...and at least this long (a TLS handshake on loopback takes milliseconds)
 
 
 def _free_port() -> int:
@@ -109,7 +113,7 @@ def _free_port() -> int:
 def _point_to_point(config: dict, listen: list[str], connect: list[str]) -> dict:
     """The identity's TLS and ACL, but exactly the links given: no anchor, no gossiped links."""
     config["listen"] = {"endpoints": listen}
-    config["connect"] = {"endpoints": connect, "timeout_ms": PROBE_TIMEOUT_MS if connect else 0,
+    config["connect"] = {"endpoints": connect, "timeout_ms": CONNECT_TIMEOUT_MS if connect else 0,
                          "exit_on_failure": True}
     config["scouting"]["gossip"]["autoconnect"] = {"router": [], "peer": []}
     return config
@@ -238,14 +242,26 @@ def test_only_peers_with_a_certificate_of_the_demo_ca_can_connect(pki, tmp_path)
                                         root_ca_certificate=str(pki["foreign_ca"])), False),
         "plain tcp to the TLS port": (plain_tcp, False),
     }
-    procs = {}
-    try:
-        for i, (name, (config, _)) in enumerate(cases.items()):
-            path = tmp_path / f"probe{i}.json5"
+    procs, reports = {}, {}
+
+    def probe(names, timeout_ms: float) -> None:
+        for name in names:
+            path = tmp_path / f"probe{len(procs)}.json5"
+            config = cases[name][0]
+            config["connect"]["timeout_ms"] = int(timeout_ms)
             path.write_text(json.dumps(config))
-            procs[name] = _child("probe", path, tmp_path, f"probe{i}")
+            procs[name] = _child("probe", path, tmp_path, f"probe{len(procs)}")
+        for name in names:
+            reports[name] = _read_report(procs[name], timeout_ms / 1000 + 20, name)
+    try:
+        # the rightful peers first, with all the time a busy machine needs; the refused ones then try
+        # REFUSED_MARGIN times as long as the slowest rightful handshake took here (at least REFUSED_MIN_MS)
+        rightful = [name for name, (_, connects) in cases.items() if connects]
+        probe(rightful, CONNECT_TIMEOUT_MS)
+        slowest_s = max(reports[name].get("open_s", 0.0) for name in rightful)
+        probe([name for name in cases if name not in rightful], max(REFUSED_MIN_MS, REFUSED_MARGIN * 1000 * slowest_s))
         for name, (_, should_connect) in cases.items():
-            report = _read_report(procs[name], 20, name)
+            report = reports[name]
             assert report["connected"] is should_connect, f"{name}: {report}"
             if should_connect:
                 assert report["peers"] == 1

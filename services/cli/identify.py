@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from shared import identification as idn
+from shared import linear_parameters as lp
 from shared.assembly import assembly_from_dict, load_assembly
 from shared.control import ControlSettings
 from shared.errors import InputError
@@ -146,7 +147,7 @@ def analyse(assembly, settings: ControlSettings, spec: dict, library, t, q, tau,
              "declared": [float(ident.declared_lo[i]), float(ident.declared_hi[i])],
              "nominal": float(ident.nominal[i]), "well_excited": bool(ident.well_excited[i]),
              "outside": bool(outside_base[i])} for i in range(ident.estimate.size)]
-    params = idn.parameters(model)
+    params = lp.parameters(model)
     for row, j in enumerate(params.sigmoid):
         for k, name in enumerate(("phi1", "phi2", "phi3")):
             e, s = float(ident.sigmoid[row, k]), float(std[ident.estimate.size + 3 * row + k])
