@@ -69,9 +69,8 @@ def test_cell_tracks_survives_a_router_restart_and_resumes(cell):
         headers = {"Authorization": f"Bearer {cell.token}"}
         httpx.post(f"{api}/trajectory", json={"kind": "named", "name": "paper"}, headers=headers).raise_for_status()
         try:
-            tracking = wait_for(lambda: diagnostics.last(lambda d: d.deployment_id == deployment
-                                                         and d.mode == "trajectory" and d.cycles > 500),
-                                "tracking on the plant host")
+            wait_for(lambda: diagnostics.last(lambda d: d.deployment_id == deployment
+                                              and d.mode == "trajectory" and d.cycles > 500), "tracking on the plant host")
         except AssertionError as e:  # what each host said, and what the test saw last
             raise AssertionError(f"{e}; last diagnostics {diagnostics.last()}; last state "
                                  f"{states.last()}; logs: " + " | ".join(
@@ -89,6 +88,7 @@ def test_cell_tracks_survives_a_router_restart_and_resumes(cell):
         safe = wait_for(lambda: next((s for s in states.items[mark:] if s.status == "safe_stop"), None),
                         "the plant's state after the restart")
         assert safe.deployment_id == ""  # it stays stopped until the operator resumes
+        faulted = len(diagnostics.items), diagnostics.last().cycles  # (the cycles stop in the fault)
         resume = subprocess.run([sys.executable, "-m", "services.cli.main", "resume", "--robot", ROBOT, "--zenoh",
                                  str(cell.configs["client"])], cwd=ROOT, env=cell.env(), capture_output=True,
                                 text=True, timeout=60)
@@ -96,8 +96,9 @@ def test_cell_tracks_survives_a_router_restart_and_resumes(cell):
         after = len(states.items)
         ok = wait_for(lambda: next((s for s in states.items[after:] if s.status == "ok"
                                     and s.deployment_id == deployment), None), "control again after the resume")
-        wait_for(lambda: diagnostics.last(lambda d: d.deployment_id == deployment and d.mode in ("hold", "trajectory")
-                                          and d.cycles > tracking.cycles + 500), "the controller cycling again")
+        wait_for(lambda: next((d for d in diagnostics.items[faulted[0]:] if d.deployment_id == deployment and
+                               d.mode in ("hold", "trajectory") and d.cycles > faulted[1] + 500), None),
+                 "the controller cycling again")  # (after the resume: not the tracking before the router went)
         assert any(c.seq > ok.seq for c in commands.items), "no command answers the resumed plant"
         assert "resumed from the safe state" in cell.log("plant")
         assert httpx.get(f"{api}/deployments", headers=headers).raise_for_status().json() == stored

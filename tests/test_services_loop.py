@@ -282,6 +282,7 @@ def test_bus_survives_the_anchor_peer_dying_and_restarting(stack, port):
         _alive(sess, robot, "plant", "controller")
         sess.put(keys.deployment, deployment)
         before = _diag_of(diags, "dep-p", "hold", min_time=0.2)
+        wait_for(lambda: diags.last().cycles > before.cycles, "the loop cycling on")  # (slowly, on a busy machine)
         stack.kill(plant)
         wait_for(lambda: not bus.wait_alive(sess, keys.alive("plant"), 0.1), "the plant's token to vanish")
         frozen = diags.last().cycles
