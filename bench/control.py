@@ -20,16 +20,16 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from shared.assembly import load_assembly
-from shared.library import ModelErrorSpec, perturbed_library
-from shared.library_loader import load_library
-from shared.bounds import make_bound
-from shared.control import ControlSettings, Reference, make_controller, make_deployment
-from shared.dynamics import pinocchio_model
-from shared.gains import inertia_eigenvalue_samples
-from shared.model import build_model, friction_torque
-from shared.simulation import load_scenario
-from shared.trajectory import sin_squared_within
+from shared.control.bounds import make_bound
+from shared.control.controller import ControlSettings, make_controller, make_deployment
+from shared.control.gains import inertia_eigenvalue_samples
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.library import ModelErrorSpec, perturbed_library
+from shared.model.library_loader import load_library
+from shared.model.robot import build_model, friction_torque
+from shared.runtime.trajectory import Reference, sin_squared_within
+from shared.sim.simulation import load_scenario
 
 ASSEMBLIES = ("paper-1", "paper-2", "paper-3", "paper-4", "paper-5", "paper-6", "panda")
 PAPER_OMEGA = (0.22, 0.15, 0.18, 0.2, 0.28, 0.32, 0.3)  # rad/s, Sec. V eq. 32

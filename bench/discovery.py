@@ -19,12 +19,11 @@ from pathlib import Path
 import httpx
 
 from services.bus import close_session, open_session
-from services.cli.deploy import deploy_and_wait
-from services.cli.up import stack_services
-from services.compose import Stack, free_port
+from services.compose import Stack, free_port, stack_services
 from services.config_api.auth import auth_headers
-from shared.keys import robot_keys
-from shared.messages import ReconfigureRequest, Topology, TorqueCommand, decode, encode
+from services.config_api.client import deploy_and_wait
+from shared.wire.keys import robot_keys
+from shared.wire.messages import ReconfigureRequest, Topology, TorqueCommand, decode, encode
 
 ROOT = Path(__file__).resolve().parents[1]
 CHAINS = {name: json.loads((ROOT / "deploy" / "assemblies" / f"{name}.json").read_text())["modules"]

@@ -12,15 +12,14 @@ import warnings
 import numpy as np
 import pinocchio as pin
 
-from shared import identification as idn
-from shared import linear_parameters as lp
-from shared.excitation import excitation, excitation_shape
-from shared.assembly import load_assembly
-from shared.control import ControlSettings
-from shared.dynamics import pinocchio_model
-from shared.library import GazSigmoid
-from shared.model import build_model
-from shared.trajectory import rest_configuration
+from shared.control import identification as idn
+from shared.control.controller import ControlSettings
+from shared.model import linear_parameters as lp
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.library import GazSigmoid
+from shared.model.robot import build_model, rest_configuration
+from shared.runtime.excitation import excitation, excitation_shape
 
 
 def add_arguments(parser) -> None:

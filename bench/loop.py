@@ -50,26 +50,28 @@ import httpx
 import numpy as np
 import zenoh
 
-from bench.stalls import StallProbe
-from bench.multihost import loop_figures as multihost_figures
+from bench.common import Arrivals, assembly_body
 from bench.discovery import discovery_ms
+from bench.multihost import loop_figures as multihost_figures
+from bench.stalls import StallProbe
 from services import stages
 from services.bus import close_session, on_network_thread, open_session, wait_alive
-from services.cli.deploy import deploy_and_wait
-from services.cli.up import stack_services
-from services.compose import Stack, free_port, highest_rt_priority, lowest_cpu_latency, realtime_threads
+from services.compose import (Stack, free_port, highest_rt_priority, lowest_cpu_latency, realtime_threads,
+                               stack_services)
 from services.config_api.auth import auth_headers
+from services.config_api.client import deploy_and_wait
 from services.cycle_host import CYCLE_PARTS, SPAN_STAGES
 from services.runtime import release_cpu_latency, request_cpu_latency, tune_for_latency
-from shared.cycle import ControlCycle, prepare
-from shared.deployment import build_deployment, deployment_spec, designed, forget_recent, plant_spec_of
-from shared.feasibility import hold_check
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, TrajectoryRequest, decode, encode
-from shared.motion import scenario_trajectories
-from shared.plant import Plant
-from shared.plant_spec import PlantSpec
+from shared.control.feasibility import hold_check
+from shared.core.errors import InputError
+from shared.model.plant_spec import PlantSpec
+from shared.runtime.cycle import ControlCycle, prepare
+from shared.runtime.deployment import build_deployment, deployment_spec, designed, forget_recent, plant_spec_of
+from shared.runtime.motion import scenario_trajectories
+from shared.sim.plant import Plant
+from shared.wire.keys import robot_keys
+from shared.wire.messages import (DeploymentMsg, Diagnostics, JointState, TorqueCommand, TrajectoryRequest, decode,
+                                  encode)
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = {
@@ -100,44 +102,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--floor-s", type=float, default=8.0, help="transport floor measurement, s (default 8)")
 
 
-def assembly_body(name: str, scenario: str, watchdog_periods: int | None = None) -> dict:
-    """An assembly body for POST /assemblies with the scenario's plant and control settings, and
-    with both watchdogs (controller and plant) at ``watchdog_periods`` if given."""
-    body = json.loads((ROOT / "deploy" / "assemblies" / f"{name}.json").read_text())
-    data = json.loads((ROOT / "deploy" / "scenarios" / f"{scenario}.json").read_text())
-    settings, plant = dict(data["control"]), dict(data["plant"])
-    if watchdog_periods is not None:
-        settings["watchdog_periods"] = plant["watchdog_periods"] = watchdog_periods
-    return {**body, "settings": settings, "plant": plant}
-
-
 def _percentiles_us(seconds) -> dict:
     us = np.asarray(seconds, dtype=float) * 1e6
     return {"p50": float(np.percentile(us, 50)), "p99": float(np.percentile(us, 99)), "max": float(us.max())}
-
-
-class Arrivals:
-    """The samples of one key with their arrival times (perf_counter), kept raw while ``recording``:
-    decoding waits for the end, so that the observer loads the machine as little as it can."""
-
-    def __init__(self, session, key: str):
-        self.raw: list[tuple[float, bytes]] = []
-        self.recording = False
-        self._sub = session.declare_subscriber(key, on_network_thread(self._arrived))
-
-    def _arrived(self, sample) -> None:
-        if self.recording:
-            self.raw.append((time.perf_counter(), sample.payload.to_bytes()))
-
-    def first_by_seq(self, cls) -> dict[int, float]:
-        """seq -> first arrival time (a lockstep plant re-publishes a state it waits on)."""
-        times: dict[int, float] = {}
-        for t, data in self.raw:
-            times.setdefault(decode(data, cls).seq, t)
-        return times
-
-    def close(self) -> None:
-        self._sub.undeclare()
 
 
 class Latest:
@@ -326,7 +293,7 @@ def redeploy_work(names=("paper-2", "paper-5")) -> dict:
     """The work of one redeployment done in this process, ms per assembly: config_api's (the message
     read and checked; the hold check; the design on the model read) and a receiver's (the message read,
     the shipped design checked and built, the cycle's side prepared); built anew (not reused: see
-    shared.deployment), as the first deployment of an assembly is."""
+    shared.runtime.deployment), as the first deployment of an assembly is."""
     out = {}
     for name in names:
         forget_recent()

@@ -223,9 +223,9 @@ def serve_router(config: str) -> int:
 def _record_loop(cell: Cell, keys, duration_s: float, rate_hz: float) -> tuple:
     """Start the cell's router and stack, deploy the panda at ``rate_hz`` and record the arrivals of
     states and commands at the router's namespace for ``duration_s`` (after a 1 s warm-up)."""
-    from bench.loop import Arrivals, assembly_body  # the loop bench's own observer and deployment body
-    from services.cli.deploy import deploy_and_wait
+    from bench.common import Arrivals, assembly_body
     from services.compose import free_port
+    from services.config_api.client import deploy_and_wait
 
     cell.start_router()
     api = cell.start_stack(keys.robot, "realtime", free_port())
@@ -257,8 +257,8 @@ def loop_figures(duration_s: float = 5.0, rate_hz: float = 500.0) -> dict:
     reason = unavailable()
     if reason is not None:
         return {"available": False, "reason": reason}
-    from shared.keys import robot_keys
-    from shared.messages import JointState, TorqueCommand
+    from shared.wire.keys import robot_keys
+    from shared.wire.messages import JointState, TorqueCommand
 
     keys, token, user_token = robot_keys("bench-multihost"), secrets.token_urlsafe(16), os.environ.get("MRRCTL_TOKEN")
     os.environ["MRRCTL_TOKEN"] = token  # what deploy_and_wait sends

@@ -27,15 +27,14 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from bench.loop import assembly_body
+from bench.common import assembly_body
 from bench.stalls import StallProbe
 from services.bus import close_session, on_network_thread, open_session
-from services.cli.up import stack_services
-from services.compose import Stack, free_port, highest_rt_priority, realtime_threads
-from shared.control import ControlSettings
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand, decode, flags_raised
+from services.compose import Stack, free_port, highest_rt_priority, realtime_threads, stack_services
+from shared.control.controller import ControlSettings
+from shared.core.errors import InputError
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, TorqueCommand, decode, flags_raised
 
 WARMUP_S = 3.0
 RSS_GROWTH_MB = 20.0

@@ -160,7 +160,7 @@ def start_stack(tmp: Path, view_port: int) -> tuple[subprocess.Popen, list[str]]
     """``mrrctl up --lockstep --view`` on a private bus; returns once it runs (its output kept)."""
     env = {**os.environ, "MRRCTL_ZENOH_PORT": str(free_port()), "MRRCTL_TOKEN": secrets.token_hex(16),
            "PYTHONUNBUFFERED": "1"}
-    mrrctl = [sys.executable, "-c", "import sys; from services.cli import main; sys.exit(main())"]
+    mrrctl = [sys.executable, "-c", "import sys; from cli import main; sys.exit(main())"]
     proc = subprocess.Popen([*mrrctl, "up", "--lockstep", "--view", "--robot", "viewcheck", "--port", str(free_port()),
                              "--view-port", str(view_port), "--db", str(tmp / "view_check.sqlite3")], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)

@@ -19,7 +19,7 @@ from pathlib import Path
 import json5
 import zenoh
 
-from shared.errors import InputError
+from shared.core.errors import InputError
 
 ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 DEFAULT_CONFIG = "peer-loopback"

@@ -46,7 +46,7 @@ import sys
 import threading
 import time
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TextIO
 
@@ -55,7 +55,9 @@ import yaml
 
 from services.bus import LivelinessWatch
 from services.runtime import CPU_LATENCY_DEVICE, release_cpu_latency, request_cpu_latency
-from shared.errors import InputError
+from shared.core.errors import InputError
+
+COMPOSE_FILE = Path(__file__).resolve().parents[1] / "deploy" / "compose.yaml"  # the robot stack
 
 READY_KINDS = ("log", "http", "liveliness")
 _VARIABLE = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
@@ -254,6 +256,19 @@ def load_compose(path: str | Path, variables: dict) -> tuple[ServiceSpec, ...]:
     for name in specs:
         visit(name, ())
     return tuple(ordered)
+
+
+def stack_services(robot: str, clock: str, api_port: int, db: str | Path,
+                   compose: Path = COMPOSE_FILE, co_located: bool = False) -> tuple[ServiceSpec, ...]:
+    """The services of the compose file for one robot stack (the variables its commands use).
+    ``co_located``: CONTROL=co-located (the plant runs the control cycle) and no controller service."""
+    variables = {"PYTHON": sys.executable, "ROBOT": robot, "CLOCK": clock, "API_PORT": api_port,
+                 "DB": str(Path(db).resolve()), "CONTROL": "co-located" if co_located else "networked"}
+    services = load_compose(compose, {**os.environ, **variables})
+    if not co_located:
+        return services
+    return tuple(replace(s, depends_on=tuple(d for d in s.depends_on if d != "controller"))
+                 for s in services if s.name != "controller")
 
 
 # ---------------------------------------------------------------------------------------------

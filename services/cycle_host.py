@@ -1,11 +1,11 @@
-"""The controller's message handling around one ``shared.cycle.ControlCycle``, on a given session: used
+"""The controller's message handling around one ``shared.runtime.cycle.ControlCycle``, on a given session: used
 by the controller service (states from the bus, loop.py) and by a co-located plant (states handed
 over in-process, one call per cycle: services.plant_sim, services.adapters.franka).
 
 ``answer`` runs one cycle and publishes its command (observers and recorders see it in both modes).
 Everything else reaches the cycle through an inbox that the thread running the cycles empties at the
 start of each: trajectory requests and setpoints (decoded on their Zenoh threads), and deployments
-(read by the builder thread: ``shared.deployment``, its shipped design or one made here, prepared
+(read by the builder thread: ``shared.runtime.deployment``, its shipped design or one made here, prepared
 off the loop, and for a co-located plant its side prepared too). So no other thread waits for the
 lock of a cycle thread that runs flat out (a co-located lockstep plant), and the cycle's inputs
 change only at cycle boundaries. While no cycle runs, the diagnostics thread empties the inbox
@@ -27,12 +27,13 @@ import zenoh
 
 from services import bus, stages
 from services.runtime import LimitedLog, background_thread, tune_for_latency
-from shared.cycle import ControlCycle, prepare
-from shared.deployment import DeploymentSpec, build_deployment, deployment_spec
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand, TrajectoryRequest, decode, encode
-from shared.motion import prepare_named, scenario_trajectories
+from shared.core.errors import InputError
+from shared.runtime.cycle import ControlCycle, prepare
+from shared.runtime.deployment import DeploymentSpec, build_deployment, deployment_spec
+from shared.runtime.motion import prepare_named, scenario_trajectories
+from shared.wire.keys import robot_keys
+from shared.wire.messages import (DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand, TrajectoryRequest,
+                                  decode, encode)
 
 DIAGNOSTICS_HZ = 50.0
 MAX_PENDING_REQUESTS = 64  # motion requests waiting for the preparing thread; more are refused

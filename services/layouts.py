@@ -1,4 +1,4 @@
-"""The live view's layouts, both from ``shared.live_view.layout()``: deploy/foxglove/mrrctl.json in the
+"""The live view's layouts, both from ``services.telemetry.live_view.layout()``: deploy/foxglove/mrrctl.json in the
 current Foxglove format, and deploy/foxglove/mrrctl-lichtblick.json in the older format that
 Lichtblick and Foxglove Studio load (``configById``, a binary ``layout`` tree of panel ids,
 ``globalVariables``, ``userNodes``, ``playbackConfig``; each panel's title as its config's
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import foxglove.layouts as fl
 
-from shared.errors import InputError
-from shared.live_view import layout
+from services.telemetry.live_view import layout
+from shared.core.errors import InputError
 
 FOXGLOVE_DIR = Path(__file__).resolve().parents[1] / "deploy" / "foxglove"
 FOXGLOVE_LAYOUT, OLDER_LAYOUT = FOXGLOVE_DIR / "mrrctl.json", FOXGLOVE_DIR / "mrrctl-lichtblick.json"

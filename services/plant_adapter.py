@@ -1,7 +1,7 @@
 """The plant side of the bus contract (docs/plant-contract.md), shared service infrastructure of every
 plant: the MuJoCo simulator (services.plant_sim) and the robot adapters, ROS 2 and Franka (services.adapters).
 
-``CommandGate`` (shared.safety) is the per-cycle state of a plant's command input, without I/O: which
+``CommandGate`` (shared.runtime.safety) is the per-cycle state of a plant's command input, without I/O: which
 commands are valid (seq echo, deployment id, joint count), the command watchdogs and the safe state,
 and the torque guard (torque limits, the modules' torque-rate limit, a final finite / in-limit check).
 ``PlantAdapter`` puts a gate on the bus: one Zenoh session (services.bus), JointState publishing
@@ -29,12 +29,12 @@ import zenoh
 from services import stages
 from services.bus import Mailbox, close_session, follow_deployments, on_network_thread, open_session
 from services.runtime import LimitedLog, background_thread
-from shared.deployment import DeploymentSpec, deployment_spec
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, JointState, ResumeRequest, TorqueCommand, decode, encode
-from shared.safety import DEFAULT_WATCHDOG_PERIODS, CommandGate, PlantDeployment
-from shared.safety import plant_deployment as deployment_of
+from shared.core.errors import InputError
+from shared.runtime.deployment import DeploymentSpec, deployment_spec
+from shared.runtime.safety import DEFAULT_WATCHDOG_PERIODS, CommandGate, PlantDeployment
+from shared.runtime.safety import plant_deployment as deployment_of
+from shared.wire.keys import robot_keys
+from shared.wire.messages import DeploymentMsg, JointState, ResumeRequest, TorqueCommand, decode, encode
 
 DEPLOYMENT_POLL_S = 0.2  # the deployment worker checks this often whether the adapter closed
 # wake: command put -> its callback runs; decode; guard: the gate's checks; tick_late: a wall-clock
@@ -60,7 +60,7 @@ class Accepted:
 
 def plant_deployment(msg: DeploymentMsg, accept: Callable[[DeploymentSpec], Any]) -> PlantDeployment:
     """The deployment ``msg`` as a plant runs it: parsed and its model built once
-    (``shared.deployment.deployment_spec``), then ``accept(spec)`` says whether this robot can run it:
+    (``shared.runtime.deployment.deployment_spec``), then ``accept(spec)`` says whether this robot can run it:
     it returns the adapter's context (or an ``Accepted``) or raises InputError saying why not."""
     return accepted_deployment(deployment_spec(msg), accept)
 

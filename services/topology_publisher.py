@@ -8,7 +8,7 @@ import time
 
 import zenoh
 
-from shared.messages import Topology, encode
+from shared.wire.messages import Topology, encode
 
 
 class TopologyPublisher:

@@ -1,5 +1,5 @@
 """The live view: a Foxglove WebSocket server (foxglove-sdk) that follows one robot's bus keys and
-publishes the channels of shared/live_view.py; the robot description also as the parameter
+publishes the channels of services/telemetry/live_view.py; the robot description also as the parameter
 ``/robot_description``; the topology from the bus and, every TOPOLOGY_REFRESH_S, config_api's GET
 /topology (``--api``: the pending one, the policy). ``python -m services.view --robot mrr [--port 8765]
 [--api URL]`` (or ``mrrctl view``); it prints ``mrrctl view: serving ws://HOST:PORT`` once it listens."""
@@ -22,12 +22,12 @@ from foxglove.websocket import Capability
 from services.bus import CONFIG_ENV, Mailbox, close_session, end_process, follow_deployments, follow_latest, \
     open_session, service_main, stop_on_signals
 from services.compose import ServiceSpec, load_compose
-from shared.deployment import deployment_spec
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.live_view import CHANNELS, JOINT_COMMANDS, JOINT_STATES, ROBOT_DESCRIPTION, ROBOT_SHAPES, LiveView, \
-    Payload, ViewChannel
-from shared.messages import DeploymentMsg, Diagnostics, JointState, Topology, TorqueCommand, decode
+from services.telemetry.live_view import (CHANNELS, JOINT_COMMANDS, JOINT_STATES, ROBOT_DESCRIPTION, ROBOT_SHAPES,
+                                          LiveView, Payload, ViewChannel)
+from shared.core.errors import InputError
+from shared.runtime.deployment import deployment_spec
+from shared.wire.keys import robot_keys
+from shared.wire.messages import DeploymentMsg, Diagnostics, JointState, Topology, TorqueCommand, decode
 
 DEFAULT_PORT = 8765
 COMPOSE_FILE = Path(__file__).resolve().parents[1] / "deploy" / "foxglove" / "compose.yaml"

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from shared.deployment import forget_recent
+from shared.runtime.deployment import forget_recent
 
 BUS = frozenset({
     "test_api_fuzz", "test_auth", "test_bench_loop", "test_cli_model", "test_colocated", "test_compose",
@@ -32,5 +32,5 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(autouse=True)
 def _no_recent_deployments():
-    """Every test starts without the recent models and designs (shared.deployment) of the tests before it."""
+    """Every test starts without the recent models and designs (shared.runtime.deployment) of the tests before it."""
     forget_recent()

@@ -21,12 +21,12 @@ from pathlib import Path
 import zenoh
 
 from services.bus import close_session, load_config
-from services.cli.up import COMPOSE_FILE as COMPOSE
-from services.cli.up import stack_services
+from services.compose import COMPOSE_FILE as COMPOSE
+from services.compose import stack_services
 from services.compose import Stack, StackError, free_port, set_realtime
-from shared.assembly import load_assembly
-from shared.messages import DeploymentMsg
-from shared.simulation import load_scenario
+from shared.model.assembly import load_assembly
+from shared.sim.simulation import load_scenario
+from shared.wire.messages import DeploymentMsg
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = load_scenario("paper-assemblies")  # the paper's Sec. IV plant and control settings
@@ -281,7 +281,7 @@ class Launcher:
     """A running ``mrrctl up --lockstep``: the process, its output lines and when each arrived (monotonic)."""
 
     def __init__(self, bus: PrivateBus, robot: str, port: int, db: Path, options: tuple[str, ...]):
-        self.up = subprocess.Popen([sys.executable, "-m", "services.cli.main", "up", "--lockstep", "--robot", robot,
+        self.up = subprocess.Popen([sys.executable, "-m", "cli.main", "up", "--lockstep", "--robot", robot,
                                     "--port", str(port), "--db", str(db), *options],
                                    env=bus.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []

@@ -11,10 +11,10 @@ import sys
 import httpx
 import pytest
 
-from services.cli.up import api_token
+from cli.up import api_token
 from services.config_api.auth import (Tokens, check_binding, client_token, ensure_token_file, is_loopback,
                                       load_tokens, parse_tokens)
-from shared.errors import InputError
+from shared.core.errors import InputError
 from stacks import ROOT, free_port, running_config_api
 
 ROBOT = "auth-test"

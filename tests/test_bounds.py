@@ -15,13 +15,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from shared.assembly import load_assembly
-from shared.bounds import BOUND_METHODS, IANEA, ExactHull, make_bound
-from shared.dynamics import pinocchio_model
-from shared.errors import InputError
-from shared.library import FRICTION_MODELS, Uncertain, UncertaintySpec, make_library, map_nominals
-from shared.library_loader import load_library
-from shared.model import _vec6, build_model, friction_enclosure, friction_torque
+from shared.control.bounds import BOUND_METHODS, IANEA, ExactHull, make_bound
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.library import FRICTION_MODELS, Uncertain, UncertaintySpec, make_library, map_nominals
+from shared.model.library_loader import load_library
+from shared.model.robot import _vec6, build_model, friction_enclosure, friction_torque
 
 ASSEMBLIES = ["paper-1", "paper-2", "paper-3", "paper-4", "paper-5", "paper-6", "panda"]
 STATES = 25
@@ -385,7 +385,7 @@ def test_zero_width_box_gives_disturbance_bound(name, method):
 
 def test_sigmoid_friction_enclosure():
     """Panda with only the friction uncertain: ExactHull's [Phi_ID] is the interval evaluation of the
-    sigmoid friction minus the nominal (as shared.model.friction_enclosure computes it) and holds
+    sigmoid friction minus the nominal (as shared.model.robot.friction_enclosure computes it) and holds
     the friction of every parameter on a grid over the box, vertices included, at speeds from rest
     to far beyond the limits (where exp would overflow)."""
     panda = build_model(load_assembly("panda"), _library(load_assembly("panda")))

@@ -13,8 +13,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from services.cli.main import main
-from shared.urdf import load_urdf
+from cli.main import main
+from shared.model.urdf import load_urdf
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality:UserWarning")
 
@@ -26,7 +26,7 @@ PANDA_GRAVITY_AT_ZERO = (0.0, -3.433259, 0.0, -3.256112, 0.0, 1.693638, 0.0)
 
 def _cli(*args):
     """The real command in a fresh interpreter."""
-    return subprocess.run([sys.executable, "-c", "import sys; from services.cli import main; sys.exit(main())",
+    return subprocess.run([sys.executable, "-c", "import sys; from cli import main; sys.exit(main())",
                            *map(str, args)], cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 

@@ -9,11 +9,11 @@ import httpx
 import numpy as np
 import pytest
 
-from services.cli.deploy import deploy_and_wait
-from services.cli.up import stack_services
+from services.compose import stack_services
+from services.config_api.client import deploy_and_wait
 from services.compose import Stack
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand, TrajectoryRequest, encode
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, TorqueCommand, TrajectoryRequest, encode
 from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, wait_gone
 from test_services_loop import _first_of, _limits_by_dof, _offline_error, _trajectory_start
 from waiting import Recorder, wait_for

@@ -19,7 +19,7 @@ import pytest
 from services.compose import (Stack, StackError, highest_rt_priority, load_compose, lowest_cpu_latency,
                               realtime_threads, substitute)
 from services.runtime import CPU_LATENCY_DEVICE, background_thread, request_cpu_latency
-from shared.errors import InputError
+from shared.core.errors import InputError
 from stacks import COMPOSE, gone
 from waiting import wait_for
 

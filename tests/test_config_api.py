@@ -15,18 +15,18 @@ import numpy as np
 import pytest
 
 import services.config_api.deployer as deployer_module
-import shared.control
-import shared.deployment
-from services.cli.deploy import describe
-from services.cli.main import main
+import shared.control.controller
+import shared.runtime.deployment
+from cli.deploy import describe
+from cli.main import main
 from services.config_api.deployer import Deployer
 from services.config_api.schemas import AssemblyIn
 from services.config_api.store import MIGRATIONS, Store
-from shared.assembly import assembly_from_dict
-from shared.control import ControlSettings, Gains, make_deployment
-from shared.deployment import build_deployment, deployment_spec
-from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, decode, encode
+from shared.control.controller import ControlSettings, Gains, make_deployment
+from shared.model.assembly import assembly_from_dict
+from shared.runtime.deployment import build_deployment, deployment_spec
+from shared.wire.keys import robot_keys
+from shared.wire.messages import DeploymentMsg, decode, encode
 from stacks import ROOT, PrivateBus, started_stack, wait_gone
 
 ROBOT = "api-test"
@@ -272,8 +272,8 @@ def test_a_restart_republishes_the_stored_design_without_a_new_monte_carlo(tmp_p
     def no_monte_carlo(*args, **kwargs):
         raise AssertionError("a restart must not design again")
 
-    monkeypatch.setattr(shared.control, "automatic_gains", no_monte_carlo)
-    monkeypatch.setattr(shared.deployment, "designed", no_monte_carlo)
+    monkeypatch.setattr(shared.control.controller, "automatic_gains", no_monte_carlo)
+    monkeypatch.setattr(shared.runtime.deployment, "designed", no_monte_carlo)
     link = RecordingLink()
     restarted = Deployer(store, link)
     assert link.published == [(first, True)]  # byte for byte what was published before the restart
@@ -282,7 +282,7 @@ def test_a_restart_republishes_the_stored_design_without_a_new_monte_carlo(tmp_p
 
 def test_a_stored_design_the_library_no_longer_matches_fails_after_a_restart(tmp_path, monkeypatch):
     store, _, deployment_id = deployed(tmp_path / "d.sqlite3")
-    monkeypatch.setattr(shared.deployment, "_library_bytes_digest", lambda assembly: "the files changed")
+    monkeypatch.setattr(shared.runtime.deployment, "_library_bytes_digest", lambda assembly: "the files changed")
     link = RecordingLink()
     Deployer(store, link)
     row = store.deployment(deployment_id)
@@ -291,10 +291,10 @@ def test_a_stored_design_the_library_no_longer_matches_fails_after_a_restart(tmp
 
 
 def test_a_request_of_recent_inputs_reuses_the_design_and_a_changed_input_designs_anew(tmp_path, monkeypatch):
-    """Redeploying an assembly with the inputs of a recent request (shared.deployment) publishes the
+    """Redeploying an assembly with the inputs of a recent request (shared.runtime.deployment) publishes the
     same design without a new Monte Carlo (nor a new hold check), equal to one made anew; a new
     uncertainty override or a changed setting is checked and designed again."""
-    shared.deployment.forget_recent()
+    shared.runtime.deployment.forget_recent()
     monte_carlos, hold_checks = [], []
 
     def counted(calls, real):
@@ -303,7 +303,8 @@ def test_a_request_of_recent_inputs_reuses_the_design_and_a_changed_input_design
             return real(*args, **kwargs)
         return call
 
-    monkeypatch.setattr(shared.control, "automatic_gains", counted(monte_carlos, shared.control.automatic_gains))
+    monkeypatch.setattr(shared.control.controller, "automatic_gains",
+                        counted(monte_carlos, shared.control.controller.automatic_gains))
     monkeypatch.setattr(deployer_module, "hold_check", counted(hold_checks, deployer_module.hold_check))
     store, link = Store(tmp_path / "d.sqlite3"), RecordingLink()
     deployer = Deployer(store, link)
@@ -318,8 +319,8 @@ def test_a_request_of_recent_inputs_reuses_the_design_and_a_changed_input_design
     published = [decode(data, DeploymentMsg) for data, _ in link.published]
     assert [m.id for m in published] == [first.id, again.id] and published[1].design == first.design
     build_deployment(deployment_spec(published[1]))  # a receiver takes it: the digest is of its inputs
-    shared.deployment.forget_recent()  # designed anew from the same message: the same bytes
-    _, fresh = shared.deployment.designed(deployment_spec(deployer.message(again)))
+    shared.runtime.deployment.forget_recent()  # designed anew from the same message: the same bytes
+    _, fresh = shared.runtime.deployment.designed(deployment_spec(deployer.message(again)))
     assert json.dumps(fresh) == json.dumps(again.design) and len(monte_carlos) == 2
     deployer.set_uncertainty("improv", {"relative": {"mass": 0.2}}, "t")
     widened, tuned = asyncio.run(requests(fast, {**fast, "kappa_init": 30.0}))
@@ -330,7 +331,7 @@ def test_a_request_of_recent_inputs_reuses_the_design_and_a_changed_input_design
     np.testing.assert_allclose(widened.summary["link_mass_kg"]["hi"], 1.2 * np.asarray(mass["nominal"]), rtol=1e-12)
     assert tuned.summary["kappa_init"] == 30.0 != first.summary["kappa_init"]
     store.close()
-    shared.deployment.forget_recent()
+    shared.runtime.deployment.forget_recent()
 
 
 def test_a_design_beyond_the_sampling_cap_is_refused_or_deployed_with_its_warning(api):

@@ -13,14 +13,15 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from shared.assembly import load_assembly
-from shared.motion import SCENARIOS_ROOT
-from shared.control import (ControlSettings, Reference, make_controller, make_deployment)
-from shared.dynamics import pinocchio_model
-from shared.errors import InputError
-from shared.model import build_model
-from services.cli.main import main
-from shared.tuner import mean_psd
+from cli.main import main
+from shared.control.controller import ControlSettings, make_controller, make_deployment
+from shared.control.tuner import mean_psd
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.robot import build_model
+from shared.runtime.motion import SCENARIOS_ROOT
+from shared.runtime.trajectory import Reference
 
 # the Panda at its scenario's settings (paper Sec. V): at the defaults (500 Hz, the IMPROV noise band) its
 # coupled gain cap is below the kappa floor and the design is refused

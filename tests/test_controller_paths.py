@@ -12,15 +12,13 @@ import time
 import numpy as np
 import pytest
 
-from services import bus
-from services import cycle_host as host
+from services import bus, cycle_host as host
 from services.controller.loop import ControllerService
-from shared.assembly import load_assembly
-from shared.cycle import SETTLE_S
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand, TrajectoryRequest, encode, flags_raised
-from shared.model import build_model
-from shared.trajectory import rest_configuration
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model, rest_configuration
+from shared.runtime.cycle import SETTLE_S
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, TorqueCommand, TrajectoryRequest, encode, flags_raised
 from stacks import STALL_TOLERANT, PrivateBus, scenario_deployment
 from waiting import Recorder, wait_for
 

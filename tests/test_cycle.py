@@ -1,18 +1,18 @@
-"""The control cycle's logic with no bus and no threads (shared.cycle): state filters, watchdog and
+"""The control cycle's logic with no bus and no threads (shared.runtime.cycle): state filters, watchdog and
 recovery, redeploys, references, the rate limit, faults. Time is passed in."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from shared.assembly import load_assembly
-from shared.cycle import SETTLE_S, STREAM_TIMEOUT_S, ControlCycle, prepare
-from shared.deployment import build_deployment, deployment_spec
-from shared.errors import InputError
-from shared.messages import (MAX_MOTIONS, DeploymentMsg, JointState, ReferenceSetpoint, TrajectoryRequest,
-                             flags_raised, motion_outcome)
-from shared.motion import named_trajectory, scenario_trajectories
-from shared.trajectory import rest_configuration
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.robot import rest_configuration
+from shared.runtime.cycle import SETTLE_S, STREAM_TIMEOUT_S, ControlCycle, prepare
+from shared.runtime.deployment import build_deployment, deployment_spec
+from shared.runtime.motion import named_trajectory, scenario_trajectories
+from shared.wire.messages import (MAX_MOTIONS, DeploymentMsg, JointState, ReferenceSetpoint, TrajectoryRequest,
+                                  flags_raised, motion_outcome)
 from stacks import PANDA_BAND
 
 FAST = {"mc_samples": 50, "watchdog_periods": 10}

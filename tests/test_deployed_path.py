@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 
 from services import bus
-from shared.assembly import load_assembly
-from shared.cycle import ControlCycle, prepare
-from shared.deployment import build_deployment, deployment_spec, designed
-from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, JointState, TorqueCommand, encode
-from shared.motion import scenario_trajectories
-from shared.trajectory import rest_configuration
+from shared.model.assembly import load_assembly
+from shared.model.robot import rest_configuration
+from shared.runtime.cycle import ControlCycle, prepare
+from shared.runtime.deployment import build_deployment, deployment_spec, designed
+from shared.runtime.motion import scenario_trajectories
+from shared.wire.keys import robot_keys
+from shared.wire.messages import DeploymentMsg, JointState, TorqueCommand, encode
 from stacks import PANDA_BAND, service_processes
 from waiting import Recorder, wait_for
 

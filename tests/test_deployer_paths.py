@@ -11,8 +11,8 @@ import sqlite3
 from services.config_api.deployer import Deployer
 from services.config_api.schemas import AssemblyIn
 from services.config_api.store import Store
-from shared.deployment import DESIGN_VERSION, build_deployment, deployment_spec, forget_recent
-from shared.messages import DeploymentMsg, Diagnostics, decode
+from shared.runtime.deployment import DESIGN_VERSION, build_deployment, deployment_spec, forget_recent
+from shared.wire.messages import DeploymentMsg, Diagnostics, decode
 from test_config_api import PAPER_2, RecordingLink
 
 FAST = {"mc_samples": 200}

@@ -1,15 +1,15 @@
 """A stored uncertainty override travels in the deployment message and bounds the model of every
 receiver (issue 6: libraries' uncertainty overrides are part of what a deployment is): the one
-parser ``shared.deployment.deployment_spec`` and the controller's ``build_deployment``."""
+parser ``shared.runtime.deployment.deployment_spec`` and the controller's ``build_deployment``."""
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from shared.assembly import load_assembly
-from shared.deployment import build_deployment, deployment_spec, designed
-from shared.errors import InputError
-from shared.messages import DeploymentMsg, decode, encode
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.runtime.deployment import build_deployment, deployment_spec, designed
+from shared.wire.messages import DeploymentMsg, decode, encode
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")
 

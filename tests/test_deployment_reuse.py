@@ -1,5 +1,5 @@
 """A deployment of the same inputs as a recent one reuses its model and its design
-(shared.deployment: redeploying back to an earlier robot does not build and design again), and what
+(shared.runtime.deployment: redeploying back to an earlier robot does not build and design again), and what
 is reused equals what a new build makes; any changed input (settings, the uncertainty override, the
 library's files) builds anew; the memory of recent ones is bounded."""
 from __future__ import annotations
@@ -11,14 +11,15 @@ from dataclasses import fields, replace
 import numpy as np
 import pytest
 
-import shared.control
-from shared.assembly import assembly_from_dict, load_assembly
-from shared.control import Gains
-from shared.deployment import (RECENT, Recent, build_deployment, deployment_spec, designed, forget_recent,
-                               inputs_digest)
-from shared.errors import InputError
-from shared.library import LIBRARIES_ROOT
-from shared.messages import DeploymentMsg
+import shared.control.controller
+from shared.control.controller import Gains
+from shared.core.errors import InputError
+from shared.core.recent import RECENT, Recent
+from shared.model.assembly import assembly_from_dict, load_assembly
+from shared.model.library import LIBRARIES_ROOT
+from shared.runtime.deployment import (build_deployment, deployment_spec, designed, forget_recent,
+                                       inputs_digest)
+from shared.wire.messages import DeploymentMsg
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")
 
@@ -33,16 +34,16 @@ def _msg(deployment_id: str = "d1", settings: dict | None = None, uncertainty: d
 
 @pytest.fixture
 def monte_carlos(monkeypatch):
-    """The number of Monte Carlo designs made (shared.control.automatic_gains calls), from none recent."""
+    """The number of Monte Carlo designs made (shared.control.controller.automatic_gains calls), from none recent."""
     forget_recent()
     calls = []
-    real = shared.control.automatic_gains
+    real = shared.control.controller.automatic_gains
 
     def counted(*args, **kwargs):
         calls.append(1)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(shared.control, "automatic_gains", counted)
+    monkeypatch.setattr(shared.control.controller, "automatic_gains", counted)
     yield calls
     forget_recent()
 

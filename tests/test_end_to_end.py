@@ -8,14 +8,14 @@ import httpx
 import numpy as np
 import pytest
 
-from services.cli.deploy import deploy_and_wait
-from services.cli.main import main as mrrctl
-from shared.assembly import load_assembly
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState
-from shared.model import build_model
-from shared.motion import named_trajectory, scenario_trajectories
-from shared.simulation import load_scenario, run
+from services.config_api.client import deploy_and_wait
+from cli.main import main as mrrctl
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model
+from shared.runtime.motion import named_trajectory, scenario_trajectories
+from shared.sim.simulation import load_scenario, run
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState
 from stacks import ROOT, STALL_TOLERANT, PrivateBus, started_stack, wait_gone
 from waiting import Recorder, first, wait_for
 

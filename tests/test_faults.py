@@ -16,10 +16,10 @@ from bench.stalls import StallProbe
 from services import bus
 from services.compose import free_port
 from services.controller.loop import ControllerService
-from shared.assembly import load_assembly
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode, flags_raised
-from shared.model import build_model
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode, flags_raised
 from stacks import ROOT, SERVICE_RT_PRIORITY, STALL_TOLERANT, anchored_session, scenario_deployment, service_processes
 from waiting import Collector, Recorder, wait_for, wait_http
 
@@ -161,7 +161,7 @@ def test_controller_killed_plant_stops_safely_and_resumes(stack):
         assert float(np.mean([np.abs(s.qd).mean() for s in late])) < 0.05
         # the explicit resume: the plant waits for commands again, and a new controller takes over
         env = {**stack.env}
-        result = subprocess.run([sys.executable, "-m", "services.cli.main", "resume", "--robot", robot], cwd=ROOT,
+        result = subprocess.run([sys.executable, "-m", "cli.main", "resume", "--robot", robot], cwd=ROOT,
                                 env=env, capture_output=True, text=True, timeout=60)
         assert result.returncode == 0, result.stdout + result.stderr
         waiting = wait_for(lambda: states.last(lambda s: s.status == "waiting"), "the resumed plant waiting")

@@ -1,4 +1,4 @@
-"""A deployment must be able to hold itself (shared/feasibility.py): a 58-joint chain and a chain too
+"""A deployment must be able to hold itself (shared/control/feasibility.py): a 58-joint chain and a chain too
 heavy for its first joint are refused, one that gravity overloads only in part of its joint range is
 warned about, the shipped assemblies pass without a warning; in process and through the real API."""
 from __future__ import annotations
@@ -9,14 +9,13 @@ import httpx
 import numpy as np
 import pytest
 
-from shared.assembly import assembly_from_dict, load_assembly
-from shared.control import ControlSettings
-from shared.dynamics import gravity_torque, pinocchio_model
-from shared.errors import InputError
-from shared.feasibility import MAX_JOINTS, gravity_load, hold_check
-from shared.gains import sample_configurations
-from shared.model import model_for
-from shared.trajectory import rest_configuration
+from shared.control.controller import ControlSettings
+from shared.control.feasibility import MAX_JOINTS, gravity_load, hold_check
+from shared.control.gains import sample_configurations
+from shared.core.errors import InputError
+from shared.model.assembly import assembly_from_dict, load_assembly
+from shared.model.dynamics import gravity_torque, pinocchio_model
+from shared.model.robot import model_for, rest_configuration
 from stacks import ROOT, running_config_api
 
 SECRET = "feasible-secret-0123456789"

@@ -14,12 +14,12 @@ import pytest
 
 from services.adapters import franka
 from services.adapters.franka import FrankaAdapter, franka_torque, robot_state
-from shared.assembly import load_assembly
-from shared.errors import InputError
 from services.bus import Mailbox, fetch_into
-from shared.messages import Diagnostics, DeploymentMsg, JointState, ResumeRequest, Topology, TorqueCommand, decode, \
-    encode
-from shared.model import build_model
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model
+from shared.wire.messages import (Diagnostics, DeploymentMsg, JointState, ResumeRequest, Topology, TorqueCommand,
+                                  decode, encode)
 from stacks import PANDA_BAND, PrivateBus
 from waiting import Recorder, wait_for
 

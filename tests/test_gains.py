@@ -13,12 +13,12 @@ import pinocchio as pin
 import pytest
 import scipy.linalg
 
-from shared.assembly import load_assembly
-from shared.dynamics import pinocchio_model
-from shared.gains import (INERTIA_FLOOR, automatic_gains, inertia_eigenvalue_samples, lyapunov_unit,
-                          pole_placement, robust_gain_cap, sampling_cap)
-from shared.library import Uncertain
-from shared.model import build_model
+from shared.control.gains import (INERTIA_FLOOR, automatic_gains, inertia_eigenvalue_samples, lyapunov_unit,
+                                  pole_placement, robust_gain_cap, sampling_cap)
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.library import Uncertain
+from shared.model.robot import build_model
 
 SIGMA_U_MIN, SIGMA_U, SIGMA_QD, ETA = 2.4, 2.8, 0.03, 1.1
 

@@ -15,17 +15,18 @@ import pinocchio as pin
 import pytest
 import scipy.linalg
 
-from shared.assembly import load_assembly
-from shared.bounds import ExactHull, make_bound
-from shared.control import ControlSettings, Reference, _box_vertex, make_controller, make_deployment
-from shared.deployment import design_of
-from shared.dynamics import pinocchio_model
-from shared.errors import InputError
-from shared.library import FRICTION_MODELS, Uncertain, with_uncertainty
-from shared.library_loader import load_library
-from shared.messages import Diagnostics, decode, encode
-from shared.model import build_model, friction_torque
-from shared.motion import SCENARIOS_ROOT
+from shared.control.bounds import ExactHull, make_bound
+from shared.control.controller import ControlSettings, _box_vertex, make_controller, make_deployment
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.library import FRICTION_MODELS, Uncertain, with_uncertainty
+from shared.model.library_loader import load_library
+from shared.model.robot import build_model, friction_torque
+from shared.runtime.deployment import design_of
+from shared.runtime.motion import SCENARIOS_ROOT
+from shared.runtime.trajectory import Reference
+from shared.wire.messages import Diagnostics, decode, encode
 
 LD = np.longdouble
 

@@ -1,4 +1,4 @@
-"""Hostile bus input: every decoder of shared.messages either returns a valid message or raises
+"""Hostile bus input: every decoder of shared.wire.messages either returns a valid message or raises
 InputError (never another exception), and running services drop garbage, count it and keep control."""
 from __future__ import annotations
 
@@ -13,13 +13,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services import bus
-from shared.assembly import load_assembly
-from shared.model import build_model
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import (MAX_BYTES, PLANT_STATUSES, Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint,
-                             ReconfigureRequest, ResumeRequest, Topology, TorqueCommand, TrajectoryRequest, decode,
-                             encode)
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model
+from shared.wire.keys import robot_keys
+from shared.wire.messages import (MAX_BYTES, PLANT_STATUSES, Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint,
+                                  ReconfigureRequest, ResumeRequest, Topology, TorqueCommand, TrajectoryRequest, decode,
+                                  encode)
 from stacks import scenario_deployment, service_processes
 from waiting import Recorder, wait_for
 

@@ -1,4 +1,4 @@
-"""Identification from recordings (shared/identification.py, ``mrrctl identify``): the excitation
+"""Identification from recordings (shared/control/identification.py, ``mrrctl identify``): the excitation
 trajectory, truth recovered on a simulated recording, and bad input refused with its reason."""
 from __future__ import annotations
 
@@ -9,24 +9,24 @@ import warnings
 import numpy as np
 import pytest
 
-from services.cli.identify import analyse, deployment_inputs, read_recording
-from services.cli.main import main
-from shared import identification as idn
-from shared import linear_parameters as lp
-import shared.excitation as excitation_module
-from shared.excitation import excitation_shape
-from shared.assembly import load_assembly
-from shared.control import ControlSettings
-from shared.deployment import local_spec
-from shared.dynamics import gravity_torque, inverse_dynamics, pinocchio_model
-from shared.errors import InputError
-from shared.messages import JointState, TorqueCommand
-from shared.model import build_model
-from shared.motion import named_trajectory, scenario_trajectories
-from shared.plant import Plant
-from shared.recording import Recorder, record_run
-from shared.simulation import load_scenario, run
-from shared.trajectory import check_within_limits, fourier_within, rest_configuration
+from cli.identify import analyse, deployment_inputs, read_recording
+from cli.main import main
+from shared.control import identification as idn
+from shared.model import linear_parameters as lp
+import shared.runtime.excitation as excitation_module
+from services.telemetry.recording import Recorder, record_run
+from shared.control.controller import ControlSettings
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import gravity_torque, inverse_dynamics, pinocchio_model
+from shared.model.robot import build_model, rest_configuration
+from shared.runtime.deployment import local_spec
+from shared.runtime.excitation import excitation_shape
+from shared.runtime.motion import named_trajectory, scenario_trajectories
+from shared.runtime.trajectory import check_within_limits, fourier_within
+from shared.sim.plant import Plant
+from shared.sim.simulation import load_scenario, run
+from shared.wire.messages import JointState, TorqueCommand
 
 warnings.filterwarnings("ignore", message=".*triangle inequality.*")
 
@@ -164,8 +164,8 @@ def _true_plant_violations(model, settings, signals, params, true, stride: int =
 
 def _with_payload(model, params, kg: float) -> np.ndarray:
     """The linear parameters with a point payload of ``kg`` at the tool of the last link (as the plant's)."""
-    from shared.inertia import standard_parameters
-    from shared.mjcf import PAYLOAD_RADIUS_M
+    from shared.model.inertia import standard_parameters
+    from shared.sim.mjcf import PAYLOAD_RADIUS_M
     true = params.nominal.copy()
     n = model.dof
     true[10 * (n - 1):10 * n] += standard_parameters(model.tool_placement, kg, np.zeros(3),
@@ -179,7 +179,7 @@ def _last_link_modules(assembly, model) -> set:
 
 
 def _check_payload(assembly, settings, spec, library, t, q, tau, true_of) -> dict:
-    from shared.library import with_uncertainty
+    from shared.model.library import with_uncertainty
     report = analyse(assembly, settings, spec, library, t, q, tau, settings.rate_hz)
     model = build_model(assembly, with_uncertainty(library, spec, "deployed"))
     assert report["conformance"]["samples_outside"] > 0
@@ -211,7 +211,7 @@ def test_an_undeclared_payload_is_caught_and_the_widened_box_encloses_it_light()
 def _check_tightened(assembly, settings, spec, library, t, q, tau, true, inertial: bool = True) -> dict:
     """The proposal only tightens (the relative inertial bounds too if ``inertial``), reduces the mean
     ||rho|| by a fifth at least and holds the true plant."""
-    from shared.library import with_uncertainty
+    from shared.model.library import with_uncertainty
     report = analyse(assembly, settings, spec, library, t, q, tau, settings.rate_hz)
     excluded = [p["parameter"] for p in report["parameters"] if p["outside"]]
     assert report["fault"] is None and report["conformance"]["samples_outside"] == 0, (report["conformance"], excluded)
@@ -258,7 +258,7 @@ def test_an_undeclared_payload_is_caught_on_the_mujoco_plant(tmp_path):
 def test_a_tighter_box_pays_on_the_mujoco_plant(tmp_path):
     """The truth well inside (model error uniform within 1 %, the box +-5 %): the tightened file reduces
     ||rho|| and still holds the true plant."""
-    from shared.library import ModelErrorSpec
+    from shared.model.library import ModelErrorSpec
     error = ModelErrorSpec(0.01, 0.01, 0.005, 0.01, 0.01, "uniform")
     path, plant = _recording(tmp_path, "paper-5", "excitation", 20.0, {"model_error": error})
     robot, deployment, t, q, tau = read_recording(path, None)
@@ -272,8 +272,8 @@ def test_a_tighter_box_pays_on_the_mujoco_plant(tmp_path):
 @pytest.mark.xfail(strict=False, reason="measured: RMS error 0.00532 -> 0.00552 rad (+3.7 %) with the tightened box "
                                         "(closed-loop mean ||rho|| 16.9 -> 13.9 N m; kappa_C ends at 77 either way)")
 def test_the_tighter_box_lowers_the_robust_rms_error_in_a_rerun(tmp_path):
-    from shared.library import ModelErrorSpec, with_uncertainty
-    from shared.simulation import metrics
+    from shared.model.library import ModelErrorSpec, with_uncertainty
+    from shared.sim.simulation import metrics
     error = ModelErrorSpec(0.01, 0.01, 0.005, 0.01, 0.01, "uniform")
     path, plant = _recording(tmp_path, "paper-5", "excitation", 20.0, {"model_error": error})
     robot, deployment, t, q, tau = read_recording(path, None)
@@ -322,8 +322,8 @@ def test_truth_recovered_on_the_panda(tmp_path):
 
 def test_a_live_window_is_checked_and_shown_on_the_live_view():
     """mrrctl identify --live's per-window check, and its report on the live view's /identification."""
-    from services.cli.identify import live_window
-    from shared.live_view import IDENTIFICATION, LiveView
+    from cli.identify import live_window
+    from services.telemetry.live_view import IDENTIFICATION, LiveView
     assembly = load_assembly("paper-5")
     settings = ControlSettings()
     spec = local_spec("paper-5/robust", assembly, settings)

@@ -14,8 +14,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared import intervals as ia
-from shared.intervals import Interval
+from shared.core import intervals as ia
+from shared.core.intervals import Interval
 
 PROPERTY = settings(max_examples=300, deadline=None)
 

@@ -13,11 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services import bus
-from shared.assembly import load_assembly
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import (MAX_BYTES, Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand,
-                             TrajectoryRequest, decode, encode, flags_raised)
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.wire.keys import robot_keys
+from shared.wire.messages import (MAX_BYTES, Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand,
+                                  TrajectoryRequest, decode, encode, flags_raised)
 
 ZENOH_DIR = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
 
@@ -32,7 +32,7 @@ def _diagnostics(**kw) -> Diagnostics:
 
 
 def _wire(msg) -> dict:
-    """The map on the wire, decoded with plain msgpack (independent of shared.messages.decode)."""
+    """The map on the wire, decoded with plain msgpack (independent of shared.wire.messages.decode)."""
     return msgpack.unpackb(encode(msg), raw=False)
 
 

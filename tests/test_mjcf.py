@@ -4,12 +4,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from shared.assembly import load_assembly
-from shared.dynamics import pinocchio_model
-from shared.library import ModelErrorSpec, perturbed_library
-from shared.library_loader import load_library
-from shared.mjcf import mjcf_string
-from shared.model import build_model
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.library import ModelErrorSpec, perturbed_library
+from shared.model.library_loader import load_library
+from shared.model.robot import build_model
+from shared.sim.mjcf import mjcf_string
 
 ASSEMBLIES = ["paper-1", "paper-2", "paper-3", "paper-4", "paper-5", "paper-6", "panda"]
 

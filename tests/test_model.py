@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.assembly import load_assembly
-from shared.inertia import INERTIA_ORDER
-from shared.library import UncertaintySpec, make_library, map_nominals, rot_x
-from shared.library_loader import load_library
-from shared.model import build_model
+from shared.model.assembly import load_assembly
+from shared.model.inertia import INERTIA_ORDER
+from shared.model.library import UncertaintySpec, make_library, map_nominals, rot_x
+from shared.model.library_loader import load_library
+from shared.model.robot import build_model
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality:UserWarning")
 

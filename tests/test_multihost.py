@@ -17,10 +17,10 @@ import pytest
 
 from bench.multihost import HOSTS, Cell, unavailable
 from services.bus import close_session, wait_alive
-from services.cli.deploy import deploy_and_wait
+from services.config_api.client import deploy_and_wait
 from services.compose import free_port
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, TorqueCommand
 from stacks import ROOT, STALL_TOLERANT
 from waiting import Recorder, wait_for
 
@@ -89,7 +89,7 @@ def test_cell_tracks_survives_a_router_restart_and_resumes(cell):
         safe = wait_for(lambda: next((s for s in states.items[mark:] if s.status == "safe_stop"), None),
                         "the plant's state after the restart")
         assert safe.deployment_id == ""  # it stays stopped until the operator resumes
-        resume = subprocess.run([sys.executable, "-m", "services.cli.main", "resume", "--robot", ROBOT, "--zenoh",
+        resume = subprocess.run([sys.executable, "-m", "cli.main", "resume", "--robot", ROBOT, "--zenoh",
                                  str(cell.configs["client"])], cwd=ROOT, env=cell.env(), capture_output=True,
                                 text=True, timeout=60)
         assert resume.returncode == 0, resume.stdout + resume.stderr

@@ -14,10 +14,10 @@ import sys
 import httpx
 import pytest
 
-from services.cli.deploy import deploy_and_wait
+from services.config_api.client import deploy_and_wait
 from services.config_api.store import MIGRATIONS, Store
-from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, Diagnostics
+from shared.wire.keys import robot_keys
+from shared.wire.messages import DeploymentMsg, Diagnostics
 from stacks import ROOT, PrivateBus, free_port, running_config_api, shipped_stack, wait_gone
 from waiting import Recorder, wait_for
 

@@ -4,13 +4,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from shared.assembly import load_assembly
-from shared.dynamics import TOOL_FRAME, gravity_torque, pinocchio_model
-from shared.errors import InputError
-from shared.library import GazSigmoid, ModelErrorSpec
-from shared.model import build_model
-from shared.plant import Plant, _index
-from shared.plant_spec import PlantSpec
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import TOOL_FRAME, gravity_torque, pinocchio_model
+from shared.model.library import GazSigmoid, ModelErrorSpec
+from shared.model.plant_spec import PlantSpec
+from shared.model.robot import build_model
+from shared.sim.plant import Plant, _index
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")
 

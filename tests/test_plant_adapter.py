@@ -1,4 +1,4 @@
-"""The plant contract's command side (shared/safety.py, services/plant_adapter.py,
+"""The plant contract's command side (shared/runtime/safety.py, services/plant_adapter.py,
 docs/plant-contract.md): the torque guard, command validity (seq echo, deployment id, joint
 count), the watchdogs (per published state, on a wall clock) and the safe state, restarts, and the
 safe state's hold torque against MuJoCo's gravity. tests/test_plant_contract.py runs the bus side
@@ -14,14 +14,15 @@ import pytest
 from dataclasses import replace
 
 from services.plant_adapter import Accepted, plant_deployment
-from shared.safety import DEFAULT_WATCHDOG_PERIODS, HOLD_DAMPING_FRACTION, CommandGate, PlantDeployment, guard_torque
-from shared.assembly import load_assembly
-from shared.control import ControlSettings
-from shared.dynamics import pinocchio_model
-from shared.errors import InputError
-from shared.messages import DeploymentMsg, TorqueCommand
-from shared.mjcf import mjcf_string
-from shared.model import build_model
+from shared.control.controller import ControlSettings
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.robot import build_model
+from shared.runtime.safety import (DEFAULT_WATCHDOG_PERIODS, HOLD_DAMPING_FRACTION, CommandGate, PlantDeployment,
+                                   guard_torque)
+from shared.sim.mjcf import mjcf_string
+from shared.wire.messages import DeploymentMsg, TorqueCommand
 
 
 def _deployment(name: str, deployment_id: str, rate_hz: float = 500.0) -> PlantDeployment:

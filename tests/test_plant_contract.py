@@ -21,11 +21,11 @@ from services.adapters import franka
 from services.adapters.franka import FrankaAdapter
 from services.adapters.ros2 import JointMap, Ros2Adapter
 from services.plant_sim import loop as plant_sim
-from shared.assembly import load_assembly
-from shared.messages import DeploymentMsg, JointState, ResumeRequest, TorqueCommand, encode
-from shared.model import build_model
-from shared.plant import Plant
-from shared.plant_spec import PlantSpec
+from shared.model.assembly import load_assembly
+from shared.model.plant_spec import PlantSpec
+from shared.model.robot import build_model
+from shared.sim.plant import Plant
+from shared.wire.messages import DeploymentMsg, JointState, ResumeRequest, TorqueCommand, encode
 from stacks import PrivateBus
 from waiting import Collector, Recorder, wait_for
 

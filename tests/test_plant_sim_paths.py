@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 from services.plant_sim import loop as plant_sim
-from shared.assembly import load_assembly
-from shared.messages import DeploymentMsg, TorqueCommand
-from shared.plant_spec import PlantSpec
+from shared.model.assembly import load_assembly
+from shared.model.plant_spec import PlantSpec
+from shared.wire.messages import DeploymentMsg, TorqueCommand
 from stacks import PrivateBus
 from waiting import wait_for
 

@@ -1,4 +1,4 @@
-"""Every setting has a range, written once (shared/ranges.py): a value outside it is refused naming the
+"""Every setting has a range, written once (shared/core/ranges.py): a value outside it is refused naming the
 field, the value and the range, in process, at the API (422, nothing stored, nothing on the bus) and
 on the bus (a hostile DeploymentMsg is refused by the controller and the plant and counted)."""
 from __future__ import annotations
@@ -15,12 +15,12 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from services import bus
-from shared.control import ControlSettings
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TrajectoryRequest, decode, encode
-from shared.plant_spec import PlantSpec
-from shared.ranges import CONTROL_RANGES, PLANT_RANGES, TRAJECTORY_RANGES, Range
+from shared.control.controller import ControlSettings
+from shared.core.errors import InputError
+from shared.core.ranges import CONTROL_RANGES, PLANT_RANGES, TRAJECTORY_RANGES, Range
+from shared.model.plant_spec import PlantSpec
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, TrajectoryRequest, decode, encode
 from stacks import ROOT, PrivateBus, scenario_deployment, service_processes, started_stack, wait_gone
 from waiting import Recorder, wait_for
 

@@ -1,4 +1,4 @@
-"""MCAP recordings (shared/recording.py, ``mrrctl record``): read back with the mcap reader, counts
+"""MCAP recordings (services/telemetry/recording.py, ``mrrctl record``): read back with the mcap reader, counts
 and values per channel, times, the JSON schemas checked with jsonschema_rs, and the live view's
 channels (transforms decoded with the protobuf schema in the file)."""
 from __future__ import annotations
@@ -19,16 +19,16 @@ import pytest
 from mcap.reader import make_reader
 
 from services.bus import open_session
-from services.cli import main
-from shared.app_schema import app_schema_problems
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, Topology, TorqueCommand, decode, encode
-from shared.deployment import deployment_spec, local_spec
-from shared.live_view import TRANSFORMS
-from shared.plant import Plant
-from shared.recording import RUN_GAP_S, Recorder, record_run
-from shared.simulation import load_scenario, run_scenario
+from cli import main
+from services.telemetry.app_schema import app_schema_problems
+from services.telemetry.live_view import TRANSFORMS
+from services.telemetry.recording import RUN_GAP_S, Recorder, record_run
+from shared.core.errors import InputError
+from shared.runtime.deployment import deployment_spec, local_spec
+from shared.sim.plant import Plant
+from shared.sim.simulation import load_scenario, run_scenario
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, Topology, TorqueCommand, decode, encode
 from stacks import free_port, scenario_deployment
 from test_view import protobuf_class, urdf_tool_pose, world_poses
 from waiting import Collector, wait_for
@@ -141,7 +141,7 @@ def test_mrrctl_record_writes_what_the_bus_carried(tmp_path):
     env = {**os.environ, "MRRCTL_ZENOH_PORT": str(port), "PYTHONUNBUFFERED": "1"}
     states, count = 12, 12 + 12 + 3
     # the recorder starts first and holds the bus anchor
-    proc = subprocess.Popen([sys.executable, "-c", "import sys; from services.cli import main; sys.exit(main())",
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from cli import main; sys.exit(main())",
                              "record", str(out), "--robot", "rec1", "--count", str(count)],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -270,7 +270,7 @@ def test_mrrctl_record_follows_the_deployment_for_the_live_view_channels(tmp_pat
     port = free_port()
     out = tmp_path / "deployed.mcap"
     env = {**os.environ, "MRRCTL_ZENOH_PORT": str(port), "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-c", "import sys; from services.cli import main; sys.exit(main())",
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from cli import main; sys.exit(main())",
                              "record", str(out), "--robot", "rec2", "--count", "3"],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     msg = scenario_deployment("dep-r", "paper-5")

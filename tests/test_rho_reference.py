@@ -15,14 +15,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from shared import bounds
-from shared.assembly import load_assembly
-from shared.control import _box_vertex
-from shared.dynamics import pinocchio_model
-from shared.model import build_model, friction_torque
-from shared.motion import named_trajectory, scenario_trajectories
-from shared.simulation import load_scenario, run
-from shared.trajectory import rest_configuration
+from shared.control import bounds
+from shared.control.controller import _box_vertex
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.robot import build_model, friction_torque, rest_configuration
+from shared.runtime.motion import named_trajectory, scenario_trajectories
+from shared.sim.simulation import load_scenario, run
 from test_bounds import physical_draws
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")

@@ -18,12 +18,12 @@ from rosbags.typesys import Stores, get_typestore
 
 from services.adapters.ros2 import JointMap, main
 from services.bus import Mailbox, fetch_into, open_session, wait_alive
-from shared.assembly import load_assembly
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, JointState, Topology, TorqueCommand, decode, encode
-from shared.mjcf import mjcf_string
-from shared.model import build_model
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model
+from shared.sim.mjcf import mjcf_string
+from shared.wire.keys import robot_keys
+from shared.wire.messages import DeploymentMsg, JointState, Topology, TorqueCommand, decode, encode
 from stacks import free_port
 from waiting import Collector, Recorder, wait_for
 

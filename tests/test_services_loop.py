@@ -13,14 +13,13 @@ import pytest
 from services import bus
 from stacks import ROOT, SCENARIO, ServiceProcesses, free_port, scenario_deployment, stop_and_check
 from waiting import RECORDERS, TIMEOUT_S, Recorder, wait_for
-from shared.assembly import load_assembly
-from shared.keys import robot_keys
-from shared.messages import (Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand,
-                             TrajectoryRequest, encode, flags_raised)
-from shared.model import build_model
-from shared.motion import named_trajectory, scenario_trajectories
-from shared.simulation import run as simulate
-from shared.trajectory import rest_configuration
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model, rest_configuration
+from shared.runtime.motion import named_trajectory, scenario_trajectories
+from shared.sim.simulation import run as simulate
+from shared.wire.keys import robot_keys
+from shared.wire.messages import (Diagnostics, DeploymentMsg, JointState, ReferenceSetpoint, TorqueCommand,
+                                  TrajectoryRequest, encode, flags_raised)
 
 
 
@@ -97,7 +96,7 @@ def _trajectory_start(diag: Diagnostics, assembly: str) -> float:
 
 
 def _offline_error(assembly: str, t_from: float, t_to: float) -> float:
-    """Mean tracking error norm of the same setup simulated in one process (shared.simulation)."""
+    """Mean tracking error norm of the same setup simulated in one process (shared.sim.simulation)."""
     model = _model(assembly)
     trajectory = named_trajectory("paper", model, rest_configuration(model.limits), scenario_trajectories())
     with warnings.catch_warnings():
@@ -299,7 +298,7 @@ def test_bus_survives_the_anchor_peer_dying_and_restarting(stack, port):
 
 
 def test_cli_subcommands_and_bad_input(tmp_path):
-    from services.cli.main import main
+    from cli.main import main
     for command in ("controller", "plant"):
         with pytest.raises(SystemExit) as e:
             main([command, "--help"])

@@ -10,12 +10,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from services.cli import figures
-from services.cli.main import main
-from shared.errors import InputError
-from shared.motion import list_scenarios
-from shared.simulation import (FIGURE_KINDS, SimulationResult, highpass, load_scenario, metrics, run, run_scenario,
-                               scenario_from_dict)
+from cli import figures
+from cli.main import main
+from shared.core.errors import InputError
+from shared.runtime.motion import list_scenarios
+from shared.sim.simulation import (FIGURE_KINDS, SimulationResult, highpass, load_scenario, metrics, run, run_scenario,
+                                   scenario_from_dict)
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")
 
@@ -362,7 +362,7 @@ def test_cli_paper_writes_a_report_with_every_claim(tmp_path, capsys):
 
 
 def test_paper_claims_are_computed_from_the_metrics():
-    from services.cli.paper import evaluate_claims
+    from cli.paper import evaluate_claims
 
     def rec(assembly, controller, **m):
         base = {"rms_error_rad": 0.02, "rms_error_per_joint_rad": [0.01] * 7, "torque_rms_nm": 10.0,

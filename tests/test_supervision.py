@@ -19,14 +19,14 @@ import numpy as np
 import yaml
 
 from bench.stalls import StallProbe
-from services.cli.up import COMPOSE_FILE, stack_services
+from services.compose import COMPOSE_FILE, stack_services
 from services.config_api.auth import auth_headers
-from shared.cycle import ControlCycle, prepare
-from shared.deployment import build_deployment, deployment_spec
-from shared.keys import robot_keys
-from shared.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, flags_raised
-from shared.motion import scenario_trajectories
-from shared.trajectory import rest_configuration
+from shared.model.robot import rest_configuration
+from shared.runtime.cycle import ControlCycle, prepare
+from shared.runtime.deployment import build_deployment, deployment_spec
+from shared.runtime.motion import scenario_trajectories
+from shared.wire.keys import robot_keys
+from shared.wire.messages import DeploymentMsg, Diagnostics, JointState, TorqueCommand, flags_raised
 from stacks import ROOT, PrivateBus, free_port, launched, mrrctl_up, service_pid
 from waiting import Recorder, wait_for
 
@@ -94,7 +94,7 @@ def test_each_killed_service_is_restarted_and_the_cell_goes_on(tmp_path, monkeyp
             new = wait_for(lambda: diags.last(lambda d: d.deployment_id == active and d.cycles == 0 and
                                               "plant_safe_stop" in d.dropped), "the new controller waiting")
             assert new.mode == "hold"  # it took the deployment from the bus, and serves no safe-stopped plant
-            resumed = subprocess.run([sys.executable, "-m", "services.cli.main", "resume", "--robot", robot],
+            resumed = subprocess.run([sys.executable, "-m", "cli.main", "resume", "--robot", robot],
                                      cwd=ROOT, env=bus.env, capture_output=True, text=True, timeout=60)
             assert resumed.returncode == 0, resumed.stdout + resumed.stderr
             wait_for(lambda: diags.last(lambda d: d.deployment_id == active and d.cycles > 200), "control again")

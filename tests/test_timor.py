@@ -8,13 +8,13 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from shared.assembly import load_assembly
-from shared.dynamics import pinocchio_model
-from shared.errors import InputError
-from shared.library import LIBRARIES_ROOT
-from shared.library_loader import load_library
-from shared.model import build_model
-from shared.timor import from_timor_assembly, to_timor_assembly
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.library import LIBRARIES_ROOT
+from shared.model.library_loader import load_library
+from shared.model.robot import build_model
+from shared.model.timor import from_timor_assembly, to_timor_assembly
 
 RAW = json.loads((LIBRARIES_ROOT / "improv" / "modules.json").read_text())["modules"]
 

@@ -14,13 +14,13 @@ import pytest
 
 from websockets.sync.client import connect
 
-from services.cli.main import main as mrrctl
+from cli.main import main as mrrctl
+from services.telemetry.live_view import TOPOLOGY
 from services.view import view_services
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.live_view import TOPOLOGY
-from shared.messages import Diagnostics, JointState, ReconfigureRequest, Topology, TorqueCommand, decode, encode
-from shared.topology import chain_of, remounted, shipped_name
+from shared.core.errors import InputError
+from shared.model.topology import chain_of, remounted, shipped_name
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, ReconfigureRequest, Topology, TorqueCommand, decode, encode
 from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, shipped_stack, wait_gone
 from test_view import SUBPROTOCOL, FoxgloveClient
 from waiting import TIMEOUT_S, Collector, Recorder, first, wait_for

@@ -2,11 +2,12 @@
 import numpy as np
 import pytest
 
-from shared.assembly import load_assembly
-from shared.errors import InputError
-from shared.model import build_model
-from shared.trajectory import (Hold, PointToPoint, SinSquared, check_within_limits, rest_configuration,
-                               sin_squared_within, trajectory_from_dict)
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model
+from shared.model.robot import rest_configuration
+from shared.runtime.trajectory import (Hold, PointToPoint, SinSquared, check_within_limits, sin_squared_within,
+                                       trajectory_from_dict)
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality")
 

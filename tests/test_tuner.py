@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from shared.errors import InputError
-from shared.tuner import WELCH_BATCHES, KappaTuner, hamming, mean_psd, psd_noise_level
+from shared.control.tuner import WELCH_BATCHES, KappaTuner, hamming, mean_psd, psd_noise_level
+from shared.core.errors import InputError
 
 RATE = 500.0
 CUTOFF = 50.0

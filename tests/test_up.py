@@ -13,12 +13,12 @@ import httpx
 import numpy as np
 
 from services.bus import close_session, open_session
-from services.cli.main import main as mrrctl
-from shared.keys import robot_keys
-from shared.assembly import load_assembly
-from shared.messages import Diagnostics, JointState, TorqueCommand, motion_outcome
-from shared.model import build_model
-from shared.motion import named_trajectory, scenario_trajectories
+from cli.main import main as mrrctl
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model
+from shared.runtime.motion import named_trajectory, scenario_trajectories
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, TorqueCommand, motion_outcome
 from stacks import ROOT, STALL_TOLERANT, PrivateBus, free_port, mrrctl_up, shipped_stack, started_stack, wait_gone
 from waiting import Recorder, first, wait_for
 

@@ -12,12 +12,12 @@ import pinocchio as pin
 import pytest
 from scipy.spatial.transform import Rotation
 
-from shared.assembly import assembly_from_dict, load_assembly
-from shared.dynamics import pinocchio_model
-from shared.errors import InputError
-from shared.model import build_model
-from shared.urdf import load_urdf, urdf_string, write_urdf
-from shared.urdf_library import NAMESPACE
+from shared.core.errors import InputError
+from shared.model.assembly import assembly_from_dict, load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.robot import build_model
+from shared.model.urdf import load_urdf, urdf_string, write_urdf
+from shared.model.urdf_library import NAMESPACE
 
 pytestmark = pytest.mark.filterwarnings("ignore:.*triangle inequality:UserWarning")
 

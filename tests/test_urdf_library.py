@@ -8,12 +8,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from shared.assembly import assembly_from_dict, load_assembly
-from shared.dynamics import pinocchio_model
-from shared.errors import InputError
-from shared.model import build_model, friction_torque
-from shared.urdf import load_urdf, urdf_string
-from shared.urdf_library import parse_urdf
+from shared.core.errors import InputError
+from shared.model.assembly import assembly_from_dict, load_assembly
+from shared.model.dynamics import pinocchio_model
+from shared.model.robot import build_model, friction_torque
+from shared.model.urdf import load_urdf, urdf_string
+from shared.model.urdf_library import parse_urdf
 
 warnings.filterwarnings("ignore", message=".*triangle inequality.*")
 
@@ -319,13 +319,13 @@ def test_revolute_fingers_need_the_tip_named(tmp_path):
     ({"tip_link": 3}, "tip_link.*must be a link name"),
 ])
 def test_bad_descriptor_is_refused_with_the_field_named(tmp_path, descriptor, fault):
-    from shared.library_loader import load_library
+    from shared.model.library_loader import load_library
     with pytest.raises(InputError, match=fault):
         load_library(str(_arm_library(tmp_path, ARM, **descriptor)))
 
 
 def test_locked_joints_apply_to_urdf_libraries_only(tmp_path):
-    from shared.library_loader import load_library
+    from shared.model.library_loader import load_library
     folder = tmp_path / "dh"
     folder.mkdir()
     (folder / "library.json").write_text(json.dumps({"format": "dh", "tip_link": "x"}))

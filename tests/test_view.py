@@ -1,4 +1,4 @@
-"""The live view (shared/live_view.py, ``mrrctl view``): the payloads against Pinocchio and the URDF,
+"""The live view (services/telemetry/live_view.py, ``mrrctl view``): the payloads against Pinocchio and the URDF,
 then the server with a real Foxglove WebSocket client while a plant and a controller run on a
 private bus, across a redeploy."""
 from __future__ import annotations
@@ -21,19 +21,20 @@ from mcap.reader import make_reader
 from websockets.sync.client import connect
 
 from services import bus
-from services.cli import main
+from cli import main
 from services.compose import Stack
 from services.layouts import FOXGLOVE_LAYOUT, OLDER_LAYOUT, layout_files
+from services.telemetry.app_schema import app_schema_problems
+from services.telemetry.live_view import (CHANNELS, DIAGNOSTICS, JOINT_STATES, ROBOT_SHAPES, TOPOLOGY, TRANSFORMS,
+                                          LiveView)
+from services.telemetry.recording import Recorder
 from services.view import view_services
-from shared.deployment import deployment_spec
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.app_schema import app_schema_problems
-from shared.live_view import CHANNELS, DIAGNOSTICS, JOINT_STATES, ROBOT_SHAPES, TOPOLOGY, TRANSFORMS, LiveView
-from shared.messages import Diagnostics, JointState, Topology, TorqueCommand, encode
-from shared.recording import Recorder
-from shared.tuner import psd_noise_level
-from shared.urdf import TOOL_FRAME, WORLD_LINK, load_urdf
+from shared.control.tuner import psd_noise_level
+from shared.core.errors import InputError
+from shared.model.urdf import TOOL_FRAME, WORLD_LINK, load_urdf
+from shared.runtime.deployment import deployment_spec
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, Topology, TorqueCommand, encode
 from stacks import ROOT, PrivateBus, free_port, scenario_deployment, service_processes, wait_gone
 from waiting import TIMEOUT_S, wait_for
 

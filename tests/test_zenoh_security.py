@@ -93,8 +93,8 @@ import pytest  # noqa: E402  (the child processes above need only zenoh)
 from services.bus import load_config  # noqa: E402
 from services.security.certs import CertPair, IDENTITIES, issue_certificate, make_ca, make_demo_pki  # noqa: E402
 from services.security.certs import main as certs_main, render_config  # noqa: E402
-from shared.errors import InputError  # noqa: E402
-from shared.keys import robot_keys  # noqa: E402
+from shared.core.errors import InputError  # noqa: E402
+from shared.wire.keys import robot_keys  # noqa: E402
 
 # a Zenoh call blocked in native code never returns to Python for a signal: end the run from a thread,
 # far above the tests' own waits (it ends the whole run)

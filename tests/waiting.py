@@ -8,8 +8,8 @@ from typing import Callable
 import httpx
 import zenoh
 
-from shared.errors import InputError
-from shared.messages import decode
+from shared.core.errors import InputError
+from shared.wire.messages import decode
 
 TIMEOUT_S = 40.0  # upper bound for a wait (a hung stack fails instead of hanging)
 

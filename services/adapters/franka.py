@@ -36,10 +36,10 @@ from services.cycle_host import CycleHost
 from services.plant_adapter import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
 from services.runtime import CPU_LATENCY_DEVICE, request_cpu_latency
 from services.topology_publisher import TopologyPublisher
-from shared.deployment import DeploymentSpec
-from shared.assembly import load_assembly
-from shared.errors import InputError
-from shared.topology import chain_of
+from shared.core.errors import InputError
+from shared.model.assembly import load_assembly
+from shared.model.topology import chain_of
+from shared.runtime.deployment import DeploymentSpec
 
 CONTROLS = ("co-located", "networked")  # where the controller runs: here (default), or its own service
 FRANKA_DOF = 7

@@ -28,8 +28,8 @@ from rosbags.typesys import Stores, get_typestore
 from services.bus import end_process, service_main, stop_on_signals
 from services.plant_adapter import DEFAULT_WATCHDOG_PERIODS, PlantAdapter, log_stderr
 from services.topology_publisher import TopologyPublisher
-from shared.deployment import DeploymentSpec
-from shared.errors import InputError
+from shared.core.errors import InputError
+from shared.runtime.deployment import DeploymentSpec
 
 TYPESTORE = get_typestore(Stores.ROS2_HUMBLE)
 JOINT_STATE = "sensor_msgs/msg/JointState"

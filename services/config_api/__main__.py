@@ -8,10 +8,10 @@ import os
 import uvicorn
 
 from services.bus import end_process, service_main
-from shared.errors import InputError
-from shared.feasibility import MAX_JOINTS
-from shared.keys import check_robot_name
-from shared.topology import DEFAULT_POLICY, POLICIES
+from shared.control.feasibility import MAX_JOINTS
+from shared.core.errors import InputError
+from shared.model.topology import DEFAULT_POLICY, POLICIES
+from shared.wire.keys import check_robot_name
 
 from .app import create_app
 from .auth import TOKEN_ENV, check_binding, load_tokens, token_file

@@ -1,7 +1,7 @@
 """The FastAPI application: thin routers over the Deployer, injected with ``Depends``.
 
 Every 4xx answer is ``{"detail": {"where": ..., "reason": ...}}`` naming the field at fault, whether
-the schema (pydantic), the model builder (``shared.errors.InputError``), the token check (401) or the
+the schema (pydantic), the model builder (``shared.core.errors.InputError``), the token check (401) or the
 body-size limit (413) refused it. Changes (POST, PUT, DELETE) need the bearer token (auth.py).
 """
 from __future__ import annotations
@@ -17,9 +17,9 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
-from shared.errors import InputError
-from shared.library import natural_key
-from shared.library_loader import load_library
+from shared.core.errors import InputError
+from shared.model.library import natural_key
+from shared.model.library_loader import load_library
 
 from .auth import Tokens, requester
 from .deployer import Deployer, check_library, shipped_library_names
@@ -135,7 +135,7 @@ def get_uncertainty(library: LibraryName, deployer: Deployer = Depends(get_deplo
 @libraries.put("/libraries/{library}/uncertainty", response_model=UncertaintyOut, responses=CHANGES)
 def put_uncertainty(library: LibraryName, body: UncertaintyIn, requested_by: Requester,
                     deployer: Deployer = Depends(get_deployer)):
-    """Replace the library's uncertainty side file (shared/library.py UncertaintySpec) for the deployments
+    """Replace the library's uncertainty side file (shared/model/library.py UncertaintySpec) for the deployments
     requested from now on; checked against the library's modules first."""
     deployer.set_uncertainty(library, body.spec_dict(), requested_by)
     return uncertainty_out(deployer, library)

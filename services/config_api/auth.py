@@ -19,7 +19,7 @@ from pathlib import Path
 from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from shared.errors import InputError
+from shared.core.errors import InputError
 
 TOKEN_ENV = "MRRCTL_TOKEN"
 TOKEN_FILE_ENV = "MRRCTL_TOKEN_FILE"

@@ -11,9 +11,9 @@ from typing import Callable
 import zenoh
 
 from services.bus import close_session, open_session
-from shared.errors import InputError
-from shared.keys import SERVICES, robot_keys
-from shared.messages import DeploymentMsg, Diagnostics, TrajectoryRequest, decode, encode
+from shared.core.errors import InputError
+from shared.wire.keys import SERVICES, robot_keys
+from shared.wire.messages import DeploymentMsg, Diagnostics, TrajectoryRequest, decode, encode
 
 
 class BusLink:

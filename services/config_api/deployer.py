@@ -1,10 +1,10 @@
 """What the config_api does, apart from HTTP: validate a request as every receiver reads a deployment
-(``shared.deployment.deployment_spec``) and check that it can hold itself (``shared.feasibility``:
+(``shared.runtime.deployment.deployment_spec``) and check that it can hold itself (``shared.control.feasibility``:
 refused beyond ``max_joints`` or when gravity exceeds a torque limit at rest, warned when it does
 elsewhere in the joint range: the summary's ``warnings``), store it, make its controller design once
 off the event loop (``designed``: the Monte Carlo gains), store the design and publish the deployment with it, and follow
 the controller's diagnostics to know when it runs. One deployment request is handled at a time; one of the
-same inputs as a recent one reuses its model, hold check and design (``shared.deployment``).
+same inputs as a recent one reuses its model, hold check and design (``shared.runtime.deployment``).
 
 After a restart the stored design is published again as it was (no new Monte Carlo); a stored
 deployment whose design no longer matches its inputs (the library's files changed) is failed, and
@@ -20,17 +20,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.assembly import assembly_from_dict
-from shared.control import Deployment
-from shared.deployment import DESIGN_VERSION, DeploymentSpec, Recent, build_deployment, deployment_spec, designed
-from shared.errors import InputError
-from shared.feasibility import MAX_JOINTS, hold_check
-from shared.library import LIBRARIES_ROOT, with_uncertainty
-from shared.library_loader import load_library
-from shared.messages import DeploymentMsg, Diagnostics, TrajectoryRequest, flags_raised, motion_outcome
-from shared.model import RobotModel
-from shared.motion import move_to, named_trajectory, scenario_trajectories
-from shared.trajectory import rest_configuration
+from shared.control.controller import Deployment
+from shared.control.feasibility import MAX_JOINTS, hold_check
+from shared.core.errors import InputError
+from shared.core.recent import Recent
+from shared.model.assembly import assembly_from_dict
+from shared.model.library import LIBRARIES_ROOT, with_uncertainty
+from shared.model.library_loader import load_library
+from shared.model.robot import RobotModel, rest_configuration
+from shared.runtime.deployment import DESIGN_VERSION, DeploymentSpec, build_deployment, deployment_spec, designed
+from shared.runtime.motion import move_to, named_trajectory, scenario_trajectories
+from shared.wire.messages import DeploymentMsg, Diagnostics, TrajectoryRequest, flags_raised, motion_outcome
 
 from .bus_link import BusLink
 from .schemas import AssemblyIn, TrajectoryIn

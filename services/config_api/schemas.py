@@ -5,7 +5,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
-from shared.ranges import TRAJECTORY_RANGES
+from shared.core.ranges import TRAJECTORY_RANGES
 
 from .limits import MAX_BODY_BYTES
 
@@ -56,13 +56,14 @@ class AssemblyIn(BaseModel):
     base_pose: list[list[float]] | None = Field(None, description="4x4 world -> base connector")
     gravity: list[float] | None = Field(None, description="m/s^2; default: the library's")
     description: str | None = None
-    settings: Overrides | None = Field(None, description="ControlSettings fields (shared/control.py)")
-    plant: Overrides | None = Field(None, description="PlantSpec fields (shared/plant_spec.py) for a simulated plant")
+    settings: Overrides | None = Field(None, description="ControlSettings fields (shared/control/controller.py)")
+    plant: Overrides | None = Field(None, description="PlantSpec fields (shared/model/plant_spec.py) for a simulated "
+                                                      "plant")
     dry_run: bool = Field(False, description="true: answer the whole design and its verdicts (200), store and "
                                              "deploy nothing")
 
     def assembly_dict(self) -> dict:
-        """The assembly JSON proper, as ``shared.assembly.assembly_from_dict`` reads it."""
+        """The assembly JSON proper, as ``shared.model.assembly.assembly_from_dict`` reads it."""
         return self.model_dump(exclude={"settings", "plant", "dry_run"}, exclude_none=True)
 
 
@@ -94,7 +95,7 @@ class DeploymentSummary(BaseModel):
                                                         "settings, uncertainty, the library's files) it was made "
                                                         "from and shipped with; null: stored before designs were")
     warnings: list[str] = Field([], description="what the deployment may not do, e.g. hold itself against gravity "
-                                                "everywhere in its joint range (shared/feasibility.py)")
+                                                "everywhere in its joint range (shared/control/feasibility.py)")
     xi_bound: float | None = Field(None, description="the ultimate bound on ||xi|| of the robust controller at the "
                                                      "largest ||rho|| of the design's states (docs/guarantee.md; 0 for "
                                                      "the baselines; null: stored before it was computed)")
@@ -202,7 +203,7 @@ class ModuleUncertaintyIn(BaseModel):
 
 
 class UncertaintyIn(BaseModel):
-    """A library's uncertainty side file (``UncertaintySpec`` of shared/library.py)."""
+    """A library's uncertainty side file (``UncertaintySpec`` of shared/model/library.py)."""
 
     model_config = STRICT
     description: str | None = Field(None, max_length=2000)

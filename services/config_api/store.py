@@ -57,7 +57,7 @@ MIGRATIONS = (
         updated_by TEXT NOT NULL
     );
     """,
-    # the controller design made once (shared.deployment.design_of), JSON; NULL for older deployments
+    # the controller design made once (shared.runtime.deployment.design_of), JSON; NULL for older deployments
     """
     ALTER TABLE deployments ADD COLUMN design TEXT;
     """,
@@ -111,7 +111,7 @@ class DeploymentRow:
     requested_by: str  # the name of the bearer token, or "local"
     uncertainty: dict | None = None  # the library's uncertainty override it was built with (None: the shipped one)
     client: str = ""  # what the client says it is (X-Requested-By), unauthenticated
-    design: dict | None = None  # the design published with it (shared.deployment.design_of); None: made before
+    design: dict | None = None  # the design published with it (shared.runtime.deployment.design_of); None: made before
     #                             designs were stored, not designed yet, or not read (``with_design=False``)
 
 
@@ -137,7 +137,7 @@ class TopologyRow:
 @dataclass(frozen=True)
 class UncertaintyRow:
     library: str
-    spec: dict  # UncertaintySpec JSON (shared/library.py) as stored
+    spec: dict  # UncertaintySpec JSON (shared/model/library.py) as stored
     updated: float
     updated_by: str
 

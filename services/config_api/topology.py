@@ -2,7 +2,7 @@
 published and answered to queries: ``services.bus.follow_latest``) and, by the robot's policy, deploys it
 through the deployer's own deploy path (``auto``), keeps it pending until ``POST /topology/{seq}/accept``
 (``confirm``, the default) or only shows it (``off``). The deployment is the POSTed assembly of that chain,
-mounted as the running one (``shared.topology.remounted``), with the running deployment's settings and
+mounted as the running one (``shared.model.topology.remounted``), with the running deployment's settings and
 plant spec (the library's stored uncertainty override applies as for any POST), requested by
 ``topology:<seq>``. A chain the model builder refuses (an unknown module ID, connectors that do not mate)
 is refused with the reason stored, and nothing running is touched; a malformed topology is dropped and
@@ -22,11 +22,11 @@ from pydantic import BaseModel, Field, ValidationError
 
 from services.bus import follow_latest
 from services.runtime import LimitedLog
-from shared.assembly import assembly_from_dict
-from shared.errors import InputError
-from shared.messages import Topology, decode
-from shared.model import build_model
-from shared.topology import DEFAULT_POLICY, POLICIES, chain_of, check_policy, remounted
+from shared.core.errors import InputError
+from shared.model.assembly import assembly_from_dict
+from shared.model.robot import build_model
+from shared.model.topology import DEFAULT_POLICY, POLICIES, chain_of, check_policy, remounted
+from shared.wire.messages import Topology, decode
 
 from .auth import requester
 from .deployer import Deployer, check_library, log

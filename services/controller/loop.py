@@ -1,4 +1,4 @@
-"""The controller service: ``shared.cycle.ControlCycle`` on the bus (JointState in, TorqueCommand out).
+"""The controller service: ``shared.runtime.cycle.ControlCycle`` on the bus (JointState in, TorqueCommand out).
 
 What the controller decides is the cycle's, and how its messages are handled is ``services.cycle_host.CycleHost``'s
 (shared with a co-located plant); this shell only receives the states: the cycle thread answers the
@@ -14,10 +14,10 @@ import zenoh
 from services import bus, stages
 from services.cycle_host import CycleHost
 from services.runtime import tune_for_latency
-from shared.cycle import CLOCKS
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import JointState, decode
+from shared.core.errors import InputError
+from shared.runtime.cycle import CLOCKS
+from shared.wire.keys import robot_keys
+from shared.wire.messages import JointState, decode
 
 STATE_QUEUE = 64  # states kept for the cycle thread (a flood of invalid ones must not push out the valid one)
 

@@ -1,4 +1,4 @@
-"""The simulated robot on the bus: a MuJoCo plant (``shared.plant.Plant``) as a plant adapter.
+"""The simulated robot on the bus: a MuJoCo plant (``shared.sim.plant.Plant``) as a plant adapter.
 
 It runs on ``services.plant_adapter.PlantAdapter``, the base of every plant (ROS 2 and Franka too):
 the command gate (checks, refusals counted by reason and logged every DROP_LOG_S), the torque guard
@@ -41,17 +41,18 @@ from pathlib import Path
 from services.bus import end_process, stop_on_signals
 from services.cycle_host import CycleHost
 from services.plant_adapter import Accepted, PlantAdapter
-from services.topology_publisher import TopologyPublisher
 from services.plant_sim.reconfigure import Reconfigurer
 from services.runtime import tune_for_latency
-from shared.assembly import load_assembly
-from shared.deployment import DeploymentSpec, Recent, inputs_digest, plant_spec_of
-from shared.errors import InputError
-from shared.keys import robot_keys
-from shared.messages import DeploymentMsg
-from shared.plant import Plant
-from shared.plant_spec import PlantSpec
-from shared.topology import chain_of
+from services.topology_publisher import TopologyPublisher
+from shared.core.errors import InputError
+from shared.core.recent import Recent
+from shared.model.assembly import load_assembly
+from shared.model.plant_spec import PlantSpec
+from shared.model.topology import chain_of
+from shared.runtime.deployment import DeploymentSpec, inputs_digest, plant_spec_of
+from shared.sim.plant import Plant
+from shared.wire.keys import robot_keys
+from shared.wire.messages import DeploymentMsg
 
 CLOCKS = ("realtime", "lockstep")
 CONTROLS = ("networked", "co-located")  # where the controller runs: its own service on the bus, or here

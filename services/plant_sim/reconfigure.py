@@ -1,7 +1,7 @@
 """Live reconfiguration of the simulated robot (``mrrctl plant reconfigure``, key ``Keys.reconfigure``).
 
 A ReconfigureRequest names the new chain (module IDs, optionally another library). The plant builds
-it first, from the module library, mounted as the chain it replaces (``shared.topology.remounted``)
+it first, from the module library, mounted as the chain it replaces (``shared.model.topology.remounted``)
 and perturbed by the running plant spec; one it cannot build (an unknown module, connectors that do
 not mate) is refused, logged and counted, and the running chain is not touched. Otherwise the plant
 stops safely: the safe state, braking (the gate's hold torque) until no joint moves faster than
@@ -17,10 +17,10 @@ import numpy as np
 
 from services.bus import Mailbox
 from services.runtime import LimitedLog, background_thread
-from shared.deployment import DeploymentSpec, deployment_spec
-from shared.errors import InputError
-from shared.messages import DeploymentMsg, ReconfigureRequest, decode
-from shared.topology import chain_of, remounted
+from shared.core.errors import InputError
+from shared.model.topology import chain_of, remounted
+from shared.runtime.deployment import DeploymentSpec, deployment_spec
+from shared.wire.messages import DeploymentMsg, ReconfigureRequest, decode
 
 STOPPED_RAD_S = 0.01  # the old chain counts as stopped when no joint moves faster (true velocity)
 STOP_TIMEOUT_S = 2.0  # braking takes at most this long; then the chain is swapped anyway (at rest)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import json5
 
-from shared.errors import InputError
+from shared.core.errors import InputError
 
 SECURE_DIR = Path(__file__).resolve().parents[2] / "deploy" / "zenoh" / "secure"
 IDENTITIES = ("controller", "plant", "config_api", "client")

@@ -1,0 +1,1 @@
+"""The bus messages and key expressions (no transport: services/bus.py sends them)."""
