@@ -17,6 +17,7 @@ run: venv
 	$(BIN)/mrrctl up
 
 test: venv
+	$(BIN)/lint-imports  # the import contracts of pyproject.toml, before the suite
 	$(BIN)/python -m pytest -p randomly  # random order (pytest-randomly; the seed is printed)
 
 test-busy: venv
