@@ -568,7 +568,8 @@ class Controller:
         return self._y.copy()
 
     def step(self, q, qd, ref) -> StepResult:
-        """One control cycle: torque for the measured (q, qd) and the reference."""
+        """One control cycle: torque for the measured (q, qd) and the reference ``ref``, its desired
+        (q, qd, qdd) (a ``shared.runtime.trajectory.Reference``, or any triple)."""
         n = self.n
         try:
             q_d, qd_d, qdd_d = ref
