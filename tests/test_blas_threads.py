@@ -12,7 +12,7 @@ import pytest
 from stacks import ROOT
 
 ENTRY_POINTS = ("services.controller.loop", "services.plant_sim.loop", "services.config_api.app", "services.view",
-                "services.cli.main", "bench.loop")
+                "cli.main", "bench.loop")
 
 
 def blas_threads(module: str, **env: str) -> list[int]:

@@ -16,10 +16,10 @@ from bench.stalls import StallProbe
 from services import bus
 from services.compose import free_port
 from services.controller.loop import ControllerService
-from shared.assembly import load_assembly
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode, flags_raised
-from shared.model import build_model
+from shared.model.assembly import load_assembly
+from shared.model.robot import build_model
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, DeploymentMsg, JointState, TorqueCommand, encode, flags_raised
 from stacks import ROOT, SERVICE_RT_PRIORITY, STALL_TOLERANT, anchored_session, scenario_deployment, service_processes
 from waiting import Collector, Recorder, wait_for, wait_http
 
@@ -28,7 +28,9 @@ PERIOD_S = 1.0 / RATE_HZ
 PLANT_WATCHDOG_PERIODS = 20  # the default (the Franka Control Interface's 20 lost packets)
 CONTROLLER_WATCHDOG_PERIODS = 15  # the controller's watchdog: 30 ms
 # the controller reports a lost plant within its watchdog time, plus the longest stall of this machine
-# (bench/stalls.py, run beside the test) in that time, plus the probe's threshold and the report's hop
+# (bench/stalls.py, run beside the test) in that time, plus the probe's threshold and the report's hop;
+# seen by this test, whose subscriber stamps the arrivals under the normal scheduler, also plus the
+# longest stall of a normal process (a second probe, at this test's priority) around them
 PROBE_THRESHOLD_S = 0.005
 REPORT_SLACK_S = 0.005
 ASSEMBLY = "panda"  # its modules limit the torque rate (IMPROV modules give no rate limit)
@@ -48,12 +50,13 @@ def stack(tmp_path):
 
 @pytest.fixture
 def probe():
-    """The machine's stalls while the test runs (above the services' scheduling, as the stall probe runs)."""
-    p = StallProbe(SERVICE_RT_PRIORITY["services.controller"], PROBE_THRESHOLD_S)
+    """The machine's stalls while the test runs: above the services' scheduling, and at this test's."""
+    probes = StallProbe(SERVICE_RT_PRIORITY["services.controller"], PROBE_THRESHOLD_S), StallProbe(0, PROBE_THRESHOLD_S)
     try:
-        yield p
+        yield probes
     finally:
-        p.stop()
+        for p in probes:
+            p.stop()
 
 
 def _serve_deployment(stack, keys, msg: DeploymentMsg) -> tuple:
@@ -100,13 +103,16 @@ def test_plant_killed_then_restarted(stack, probe):
         first_fault, fault = next((t, d) for t, d in faults_after_kill() if t >= last_state)
         assert flags_raised(before, fault).get("state_timeout") and fault.deployment_id == "dep-f"
         detection = first_fault - last_state
-        probe.stop()
+        above, beside = probe
+        above.stop()
+        beside.stop()
         watchdog = CONTROLLER_WATCHDOG_PERIODS * PERIOD_S
-        stall = probe.worst_within(last_state, first_fault)
-        limit = watchdog + stall + PROBE_THRESHOLD_S + REPORT_SLACK_S
+        stall = above.worst_within(last_state, first_fault)
+        stamping = beside.worst_within(last_state - watchdog, first_fault) + PROBE_THRESHOLD_S  # this test's own
+        limit = watchdog + stall + PROBE_THRESHOLD_S + REPORT_SLACK_S + stamping
         print(f"fault reported {detection * 1e3:.1f} ms after the last state (limit {limit * 1e3:.1f} ms: "
-              f"the watchdog, a stall of {stall * 1e3:.1f} ms, slack)")
-        assert watchdog <= detection + REPORT_SLACK_S and detection <= limit, (detection, limit)
+              f"the watchdog, a stall of {stall * 1e3:.1f} ms, this test's of {stamping * 1e3:.1f} ms, slack)")
+        assert watchdog <= detection + REPORT_SLACK_S + stamping and detection <= limit, (detection, limit)
         # no command while the plant is gone
         silent_from = first_fault + 0.01
         wait_for(lambda: diags.timed()[-1][0] > silent_from + 0.3, "0.3 s of diagnostics without a plant")
@@ -161,7 +167,7 @@ def test_controller_killed_plant_stops_safely_and_resumes(stack):
         assert float(np.mean([np.abs(s.qd).mean() for s in late])) < 0.05
         # the explicit resume: the plant waits for commands again, and a new controller takes over
         env = {**stack.env}
-        result = subprocess.run([sys.executable, "-m", "services.cli.main", "resume", "--robot", robot], cwd=ROOT,
+        result = subprocess.run([sys.executable, "-m", "cli.main", "resume", "--robot", robot], cwd=ROOT,
                                 env=env, capture_output=True, text=True, timeout=60)
         assert result.returncode == 0, result.stdout + result.stderr
         waiting = wait_for(lambda: states.last(lambda s: s.status == "waiting"), "the resumed plant waiting")

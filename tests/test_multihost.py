@@ -17,10 +17,10 @@ import pytest
 
 from bench.multihost import HOSTS, Cell, unavailable
 from services.bus import close_session, wait_alive
-from services.cli.deploy import deploy_and_wait
+from services.config_api.client import deploy_and_wait
 from services.compose import free_port
-from shared.keys import robot_keys
-from shared.messages import Diagnostics, JointState, TorqueCommand
+from shared.wire.keys import robot_keys
+from shared.wire.messages import Diagnostics, JointState, TorqueCommand
 from stacks import ROOT, STALL_TOLERANT
 from waiting import Recorder, wait_for
 
@@ -89,7 +89,7 @@ def test_cell_tracks_survives_a_router_restart_and_resumes(cell):
                         "the plant's state after the restart")
         assert safe.deployment_id == ""  # it stays stopped until the operator resumes
         faulted = len(diagnostics.items), diagnostics.last().cycles  # (the cycles stop in the fault)
-        resume = subprocess.run([sys.executable, "-m", "services.cli.main", "resume", "--robot", ROBOT, "--zenoh",
+        resume = subprocess.run([sys.executable, "-m", "cli.main", "resume", "--robot", ROBOT, "--zenoh",
                                  str(cell.configs["client"])], cwd=ROOT, env=cell.env(), capture_output=True,
                                 text=True, timeout=60)
         assert resume.returncode == 0, resume.stdout + resume.stderr
@@ -99,7 +99,9 @@ def test_cell_tracks_survives_a_router_restart_and_resumes(cell):
         wait_for(lambda: next((d for d in diagnostics.items[faulted[0]:] if d.deployment_id == deployment and
                                d.mode in ("hold", "trajectory") and d.cycles > faulted[1] + 500), None),
                  "the controller cycling again")  # (after the resume: not the tracking before the router went)
-        assert any(c.seq > ok.seq for c in commands.items), "no command answers the resumed plant"
+        assert any(c.seq > ok.seq for c in commands.items), (
+            f"no command answers the resumed plant: state {ok.seq} ok, {len(commands.items)} commands, the last "
+            f"{commands.last()}; the last diagnostics {diagnostics.last()}")
         assert "resumed from the safe state" in cell.log("plant")
         assert httpx.get(f"{api}/deployments", headers=headers).raise_for_status().json() == stored
     finally:
