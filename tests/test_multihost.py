@@ -96,12 +96,11 @@ def test_cell_tracks_survives_a_router_restart_and_resumes(cell):
         after = len(states.items)
         ok = wait_for(lambda: next((s for s in states.items[after:] if s.status == "ok"
                                     and s.deployment_id == deployment), None), "control again after the resume")
+        wait_for(lambda: any(c.seq > ok.seq and c.deployment_id == deployment for c in commands.items),
+                 "a command answering the resumed plant")
         wait_for(lambda: next((d for d in diagnostics.items[faulted[0]:] if d.deployment_id == deployment and
                                d.mode in ("hold", "trajectory") and d.cycles > faulted[1] + 500), None),
                  "the controller cycling again")  # (after the resume: not the tracking before the router went)
-        assert any(c.seq > ok.seq for c in commands.items), (
-            f"no command answers the resumed plant: state {ok.seq} ok, {len(commands.items)} commands, the last "
-            f"{commands.last()}; the last diagnostics {diagnostics.last()}")
         assert "resumed from the safe state" in cell.log("plant")
         assert httpx.get(f"{api}/deployments", headers=headers).raise_for_status().json() == stored
     finally:
